@@ -1,0 +1,27 @@
+"""Shared test fixtures: explicit RNG keys and generators, markers, JAX compilation cache."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+import pytest
+
+# Compiled MJX programs take 14-45 s each on a 2-core CPU; the persistent cache lets a second
+# test run (and CI on a machine that ran the tests before) skip most of that.
+jax.config.update(
+    "jax_compilation_cache_dir",
+    os.environ.get("FOOTHOLD_JAX_CACHE", os.path.expanduser("~/.cache/foothold/jax")),
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+@pytest.fixture
+def key():
+    return jax.random.key(0)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
