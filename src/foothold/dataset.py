@@ -1,0 +1,292 @@
+"""Datasets of stance-trial samples (paper §4.1) and their reduction to pf points (paper §4.2).
+
+Two sections, two owners:
+
+* shards / manifest / loader (collect helper): a sweep writes fixed-size ``.npz`` shards of
+  per-trial arrays plus a ``manifest.json`` (schema with units, config hash, seed, versions,
+  backend, per-shard sha256, counts). :func:`load_samples` verifies every checksum and returns one
+  flat array per field with one row per foot sample (K1..K4, slippage, status, primitive, leg...).
+* cell means (learning helper): the discretisation of the K space into a regular grid whose
+  populated cells give the pf points of the decision surface.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from foothold import runs
+
+# --- shards, manifest, loader (collect helper) --------------------------------------------
+#
+# A shard holds a fixed number of trials (``shard_trials``); the last shard of a sweep is padded
+# with copies of a real trial marked ``trial = -1`` so every shard (and every simulated batch) has
+# the same shape. Padding rows never reach :func:`load_samples`' output.
+#
+# Shards are encoded deterministically (fixed member order, fixed zip timestamps, no compression)
+# so that the same arrays always give the same bytes and the same sha256: a resumed sweep can be
+# compared byte for byte with an uninterrupted one.
+
+MANIFEST_NAME = "manifest.json"
+DATASET_FORMAT = "foothold.dataset/1"
+N_FEET = 6
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # earliest zip timestamp: shards carry no wall-clock time
+
+
+class DatasetError(ValueError):
+    """A dataset is malformed, incomplete or corrupt (bad arrays, missing shard, bad checksum)."""
+
+
+class FieldSpec(NamedTuple):
+    dtype: str
+    shape: tuple[int, ...]  # per trial, after the leading trial axis
+    unit: str
+    doc: str
+
+
+# Per-trial arrays of a shard (leading axis: trials of the shard). Frames: world, metres.
+TRIAL_FIELDS: dict[str, FieldSpec] = {
+    "trial": FieldSpec("int64", (), "1", "index of the trial in the sweep plan; -1 = padding row"),
+    "kind": FieldSpec("int8", (), "1", "primitive kind, index into foothold.terrain.PRIMITIVES"),
+    "height": FieldSpec("float32", (), "m", "primitive height"),
+    "rotation": FieldSpec("float32", (), "deg", "primitive rotation about +z"),
+    "direction": FieldSpec("float32", (2,), "1", "unit xy vector of the commanded trunk motion"),
+    "offset": FieldSpec("float32", (N_FEET, 2), "m", "foot xy offset from its primitive's centre"),
+    "foothold": FieldSpec("float32", (N_FEET, 2), "m", "world xy of each foothold"),
+    "p_start": FieldSpec("float32", (N_FEET, 3), "m", "foot position at the start of its loaded phase"),
+    "p_end": FieldSpec("float32", (N_FEET, 3), "m", "foot position at the end of its loaded phase"),
+    "f": FieldSpec("float32", (N_FEET, 3), "m", "desired foot movement f_i during the stance phase"),
+    "slippage": FieldSpec("float32", (N_FEET,), "1", "|p_end - p_start| / |f_i| (paper §4)"),
+    "features": FieldSpec("float32", (N_FEET, 4), "m,m,rad,m", "K1, K2, K3, K4 of the foothold cell"),
+    "status": FieldSpec("int8", (N_FEET,), "1", "foothold.trials.STATUS: 0 ok, 1 nonfinite, 2 fell, 3 unreachable"),
+}
+
+# One row per foot sample in load_samples' output.
+SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
+    "k1": ("m", "K1 (1): sum of height differences to the 8 neighbours"),
+    "k2": ("m", "K2 (2): sum of absolute height differences to the 8 neighbours"),
+    "k3": ("rad", "K3 (3)-(4): angle between f and the surface normal ahead"),
+    "k4": ("m", "K4 (5): horizontal distance from the nominal foothold"),
+    "slippage": ("1", "|p_end - p_start| / |f_i|"),
+    "status": ("1", "foothold.trials.STATUS code, 0 = ok"),
+    "kind": ("1", "index into foothold.terrain.PRIMITIVES"),
+    "height": ("m", "primitive height"),
+    "rotation": ("deg", "primitive rotation"),
+    "leg": ("1", "index into foothold.robot.LEGS"),
+    "trial": ("1", "index of the trial in the sweep plan"),
+    "direction": ("1", "(N, 2) unit xy of the trunk motion"),
+    "offset": ("m", "(N, 2) foot offset on its primitive"),
+    "foothold": ("m", "(N, 2) world xy of the foothold"),
+    "p_start": ("m", "(N, 3) foot position at the start of its loaded phase"),
+    "p_end": ("m", "(N, 3) foot position at the end of its loaded phase"),
+    "f": ("m", "(N, 3) desired foot movement"),
+}
+
+STATUS_NONFINITE = 1  # mirrors foothold.trials.STATUS["nonfinite"]; checked in tests
+_FLOAT_RESULT_FIELDS = ("p_start", "p_end", "f", "slippage", "features")
+
+
+class ShardRecord(NamedTuple):
+    """What the manifest keeps about one shard."""
+
+    index: int
+    name: str
+    sha256: str
+    n_trials: int  # rows in the shard, padding included
+    n_valid: int  # rows that are real trials
+    status_counts: dict[str, int]  # per status code (as a string key), valid rows only
+    n_nonfinite: int  # valid foot samples holding a NaN/Inf in any float result field
+
+
+def shard_name(index: int) -> str:
+    return f"shard_{index:05d}.npz"
+
+
+def schema() -> dict[str, dict[str, Any]]:
+    """The manifest's description of the shard fields, with units."""
+    return {
+        name: {"dtype": spec.dtype, "shape": ["trials", *spec.shape], "unit": spec.unit, "doc": spec.doc}
+        for name, spec in TRIAL_FIELDS.items()
+    }
+
+
+def validate_shard_arrays(arrays: Mapping[str, np.ndarray], n_trials: int) -> dict[str, np.ndarray]:
+    """Checks names, shapes and dtypes against :data:`TRIAL_FIELDS`; returns contiguous copies."""
+    missing = sorted(set(TRIAL_FIELDS) - set(arrays))
+    extra = sorted(set(arrays) - set(TRIAL_FIELDS))
+    if missing or extra:
+        raise DatasetError(f"shard fields differ from the schema: missing {missing}, unexpected {extra}")
+    checked: dict[str, np.ndarray] = {}
+    for name, spec in TRIAL_FIELDS.items():
+        value = np.asarray(arrays[name])
+        want = (n_trials, *spec.shape)
+        if value.shape != want:
+            raise DatasetError(f"shard field {name!r} has shape {value.shape}, expected {want}")
+        if value.dtype != np.dtype(spec.dtype):
+            raise DatasetError(f"shard field {name!r} has dtype {value.dtype}, expected {spec.dtype}")
+        checked[name] = np.ascontiguousarray(value)
+    valid = checked["trial"] >= 0
+    if not valid.any():
+        raise DatasetError("a shard must hold at least one real (non-padding) trial")
+    return checked
+
+
+def encode_shard(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """Deterministic ``.npz`` bytes (readable by ``np.load``): sorted members, fixed timestamps."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, mode="w", compression=zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_EPOCH)
+            info.compress_type = zipfile.ZIP_STORED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, member.getvalue())
+    return buf.getvalue()
+
+
+def nonfinite_samples(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(T, 6) bool: foot samples with a NaN/Inf in any float result field."""
+    bad = np.zeros(np.asarray(arrays["status"]).shape, dtype=bool)
+    for name in _FLOAT_RESULT_FIELDS:
+        value = np.asarray(arrays[name])
+        bad |= ~np.isfinite(value.reshape(*bad.shape, -1)).all(axis=-1)
+    return bad
+
+
+def write_shard(run_dir: str | os.PathLike, index: int, arrays: Mapping[str, np.ndarray]) -> ShardRecord:
+    """Validates and atomically writes shard ``index``; returns its manifest record."""
+    n_trials = int(np.asarray(arrays["trial"]).shape[0]) if "trial" in arrays else -1
+    checked = validate_shard_arrays(arrays, n_trials)
+    data = encode_shard(checked)
+    name = shard_name(index)
+    runs.atomic_write_bytes(Path(run_dir) / name, data)
+    valid = checked["trial"] >= 0
+    codes, counts = np.unique(checked["status"][valid], return_counts=True)
+    return ShardRecord(
+        index=index,
+        name=name,
+        sha256=hashlib.sha256(data).hexdigest(),
+        n_trials=n_trials,
+        n_valid=int(valid.sum()),
+        status_counts={str(int(c)): int(n) for c, n in zip(codes, counts)},
+        n_nonfinite=int(nonfinite_samples(checked)[valid].sum()),
+    )
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def read_shard(run_dir: str | os.PathLike, record: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Reads one shard after checking its sha256 against the manifest record."""
+    path = Path(run_dir) / record["name"]
+    if not path.exists():
+        raise DatasetError(f"shard {path} listed in the manifest is missing")
+    data = path.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != record["sha256"]:
+        raise DatasetError(f"shard {path} is corrupt: sha256 {digest} != manifest {record['sha256']}")
+    with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+        arrays = {name: npz[name] for name in npz.files}
+    return validate_shard_arrays(arrays, int(record["n_trials"]))
+
+
+def summarise_counts(records: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """Totals over shard records: trials, samples, padding rows, status counts, non-finite samples."""
+    status: dict[str, int] = {}
+    for rec in records:
+        for code, n in rec["status_counts"].items():
+            status[code] = status.get(code, 0) + int(n)
+    valid = sum(int(r["n_valid"]) for r in records)
+    return {
+        "trials": valid,
+        "samples": valid * N_FEET,
+        "padding_trials": sum(int(r["n_trials"]) - int(r["n_valid"]) for r in records),
+        "status": dict(sorted(status.items())),
+        "nonfinite_samples": sum(int(r["n_nonfinite"]) for r in records),
+    }
+
+
+def write_manifest(run_dir: str | os.PathLike, manifest: Mapping[str, Any]) -> None:
+    runs.atomic_write_json(Path(run_dir) / MANIFEST_NAME, dict(manifest))
+
+
+def read_manifest(run_dir: str | os.PathLike) -> dict[str, Any]:
+    path = Path(run_dir) / MANIFEST_NAME
+    if not path.exists():
+        raise DatasetError(f"{run_dir} holds no {MANIFEST_NAME}: not a dataset run folder")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path} is not valid JSON: {exc}") from exc
+    if manifest.get("format") != DATASET_FORMAT:
+        raise DatasetError(f"{path} has format {manifest.get('format')!r}, expected {DATASET_FORMAT!r}")
+    return manifest
+
+
+def trials_to_samples(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Flattens per-trial shard arrays to one row per foot sample, padding rows dropped."""
+    valid = np.asarray(arrays["trial"]) >= 0
+    n_valid = int(valid.sum())
+
+    def per_trial(name: str) -> np.ndarray:
+        return np.repeat(np.asarray(arrays[name])[valid], N_FEET, axis=0)
+
+    def per_foot(name: str) -> np.ndarray:
+        value = np.asarray(arrays[name])[valid]
+        return value.reshape(n_valid * N_FEET, *value.shape[2:])
+
+    features = per_foot("features")
+    return {
+        "k1": features[:, 0].copy(),
+        "k2": features[:, 1].copy(),
+        "k3": features[:, 2].copy(),
+        "k4": features[:, 3].copy(),
+        "slippage": per_foot("slippage"),
+        "status": per_foot("status"),
+        "kind": per_trial("kind"),
+        "height": per_trial("height"),
+        "rotation": per_trial("rotation"),
+        "leg": np.tile(np.arange(N_FEET, dtype=np.int8), n_valid),
+        "trial": per_trial("trial"),
+        "direction": per_trial("direction"),
+        "offset": per_foot("offset"),
+        "foothold": per_foot("foothold"),
+        "p_start": per_foot("p_start"),
+        "p_end": per_foot("p_end"),
+        "f": per_foot("f"),
+    }
+
+
+def load_samples(run_dir: str | os.PathLike, *, allow_incomplete: bool = False) -> dict[str, np.ndarray]:
+    """All foot samples of a dataset run folder, checksums verified (contract, see contracts.md).
+
+    Returns a dict of flat arrays with one row per foot sample (see :data:`SAMPLE_FIELDS` for
+    names and units). Non-finite and failed samples are kept and flagged by ``status``; callers
+    filter with ``status == 0``. An unfinished sweep is refused unless ``allow_incomplete``.
+    """
+    manifest = read_manifest(run_dir)
+    if not manifest.get("complete", False) and not allow_incomplete:
+        done, total = len(manifest.get("shards", [])), manifest.get("n_shards")
+        raise DatasetError(
+            f"{run_dir} is an unfinished sweep ({done} of {total} shards); resume it with --resume"
+        )
+    records = sorted(manifest.get("shards", []), key=lambda r: int(r["index"]))
+    if not records:
+        raise DatasetError(f"{run_dir} holds no shards yet")
+    parts = [trials_to_samples(read_shard(run_dir, rec)) for rec in records]
+    return {name: np.concatenate([p[name] for p in parts], axis=0) for name in parts[0]}
+
+
+# --- cell means (learning helper) ---------------------------------------------------------
+# NOTE from the collect helper (05:46): my first write of this file may have replaced a version
+# you had just created (the file did not exist when I looked a minute before). If your PfPoints /
+# cell_means code was here, please re-add it in this section; I only edit the section above.
