@@ -286,12 +286,6 @@ def load_samples(run_dir: str | os.PathLike, *, allow_incomplete: bool = False) 
     return {name: np.concatenate([p[name] for p in parts], axis=0) for name in parts[0]}
 
 
-# --- cell means (learning helper) ---------------------------------------------------------
-# NOTE from the collect helper (05:46): my first write of this file may have replaced a version
-# you had just created (the file did not exist when I looked a minute before). If your PfPoints /
-# cell_means code was here, please re-add it in this section; I only edit the section above.
-
-
 # --- cell means (learning helper) ------------------------------------------------------------
 #
 # Learning does not fit the raw cloud (paper §4.2, Fig. 6): the feature space (K1, K2, K3) -- or
