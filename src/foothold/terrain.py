@@ -160,3 +160,98 @@ def from_hfield(hfield: HField) -> Terrain:
     cx, cy, lo = hfield.pos
     z = (lo + data.astype(np.float64) * elev).astype(np.float32)
     return Terrain(z=z, cell=cell_x, origin=(cx - rx, cy - ry))
+
+
+# --- ground primitives (paper §4.1, Fig. 5; shapes and sizes: docs/design/terrain.md) -------
+
+PRIMITIVES = ("step", "slope", "hole", "peak", "ridge", "groove", "hill")
+PRIMITIVE_HEIGHTS = (0.0, 0.01, 0.02, 0.03, 0.04)  # m, the paper's 0-4 cm in 1 cm steps
+PRIMITIVE_ROTATIONS = (0, 45, 90, 135, 180, 225, 270, 315)  # deg, counter-clockwise about +z
+MAX_PRIMITIVE_HEIGHT = 0.04  # m
+
+# Sizes (m) chosen against a sphere foot of radius ~1 cm (design note: docs/design/terrain.md).
+SLOPE_HALF_LENGTH = 0.03  # ramp rises over u in [-3, 3] cm: slope up to 0.67 (34 deg)
+HOLE_RADIUS = 0.02  # cosine bowl: a 1 cm foot sits wedged in it
+PEAK_RADIUS = 0.02  # cone: flank slope up to 2 (63 deg), a foot slips off its tip
+RIDGE_HALF_WIDTH = 0.02  # triangular ridge / V groove, crest along v
+HILL_RADIUS = 0.05  # cosine hill, wide and rounded: slope up to 1.26 at 4 cm
+
+# cos/sin of multiples of 45 deg, exact where they should be (0, +-1), so that a 90 deg
+# rotation of the sampling coordinates is an exact permutation of the grid.
+_H = float(np.sqrt(0.5))
+_COS_SIN_45 = {0: (1.0, 0.0), 45: (_H, _H), 90: (0.0, 1.0), 135: (-_H, _H), 180: (-1.0, 0.0),
+               225: (-_H, -_H), 270: (0.0, -1.0), 315: (_H, -_H)}
+
+
+def _cosine_bump(rho: np.ndarray, radius: float) -> np.ndarray:
+    """1 at rho = 0 falling to 0 at rho = radius with zero slope at both ends (C1)."""
+    return np.where(rho < radius, 0.5 * (1.0 + np.cos(np.pi * np.minimum(rho / radius, 1.0))), 0.0)
+
+
+def _primitive_profile(kind: str, u: np.ndarray, v: np.ndarray, height: float) -> np.ndarray:
+    """Height (m) of primitive ``kind`` in its own frame (u forward, v left), unrotated."""
+    rho = np.hypot(u, v)
+    if kind == "step":  # top plateau on u <= 0 (holds the centre cell), drop just ahead in +u
+        return np.where(u <= 0.0, height, 0.0)
+    if kind == "slope":  # ramp rising along +u, flat at both ends
+        return height * np.clip((u + SLOPE_HALF_LENGTH) / (2 * SLOPE_HALF_LENGTH), 0.0, 1.0)
+    if kind == "hole":
+        return -height * _cosine_bump(rho, HOLE_RADIUS)
+    if kind == "peak":
+        return height * np.maximum(0.0, 1.0 - rho / PEAK_RADIUS)
+    if kind == "ridge":
+        return height * np.maximum(0.0, 1.0 - np.abs(u) / RIDGE_HALF_WIDTH)
+    if kind == "groove":
+        return -height * np.maximum(0.0, 1.0 - np.abs(u) / RIDGE_HALF_WIDTH)
+    if kind == "hill":
+        return height * _cosine_bump(rho, HILL_RADIUS)
+    raise AssertionError(kind)  # unreachable: kinds are validated first
+
+
+def validate_primitive(kind: str, height: float, rotation_deg: float) -> tuple[str, float, int]:
+    """Checks a primitive variant; returns (kind, height m, rotation in {0, 45, ..., 315})."""
+    if kind not in PRIMITIVES:
+        raise TerrainError(f"unknown primitive {kind!r}; expected one of {PRIMITIVES}")
+    try:
+        height = float(height)
+        rotation = float(rotation_deg)
+    except (TypeError, ValueError) as exc:
+        raise TerrainError(f"primitive height and rotation must be numbers ({exc})") from exc
+    if not np.isfinite(height) or height < 0 or height > MAX_PRIMITIVE_HEIGHT + 1e-9:
+        raise TerrainError(
+            f"primitive height must lie in [0, {MAX_PRIMITIVE_HEIGHT}] m, got {height}"
+        )
+    steps = rotation / 45.0
+    if not np.isfinite(rotation) or abs(steps - round(steps)) > 1e-9:
+        raise TerrainError(f"primitive rotation must be a multiple of 45 deg, got {rotation_deg}")
+    return kind, min(height, MAX_PRIMITIVE_HEIGHT), int(round(steps)) % 8 * 45
+
+
+def primitive(kind: str, height: float, rotation_deg: float, cell: float = DEFAULT_CELL,
+              size: float = 0.105) -> np.ndarray:
+    """Height grid (m, float32, ``(n, n)``, n odd) of one ground primitive variant.
+
+    The patch is centred on its centre cell (the foothold, at x = y = 0); cell centres sit at
+    ``(k - n // 2) * cell``, ``n`` is the odd number nearest to ``size / cell`` (21 by default).
+    The shape is rotated counter-clockwise about +z (from +x towards +y) by ``rotation_deg``:
+    with row = +y and col = +x, ``primitive(k, h, a + 90) == np.rot90(primitive(k, h, a), -1)``
+    exactly. Zero (flat) at the border except for the step, slope, ridge and groove, which run
+    across the patch.
+    """
+    kind, height, rotation = validate_primitive(kind, height, rotation_deg)
+    cell = validate_cell(cell)
+    n = int(round(float(size) / cell))
+    n += 1 - n % 2  # odd, so that a cell sits on the centre
+    if n < 3:
+        raise TerrainError(f"primitive patch of {size} m holds fewer than 3 cells of {cell} m")
+    coords = (np.arange(n) - n // 2) * cell  # m, exact negatives about the centre
+    x, y = np.meshgrid(coords, coords)  # x[row, col] = col coordinate (+x), y = row coordinate
+    cos_a, sin_a = _COS_SIN_45[rotation]
+    u = x * cos_a + y * sin_a  # primitive frame: the world point rotated back by the angle
+    v = y * cos_a - x * sin_a
+    return (_primitive_profile(kind, u, v, height) + 0.0).astype(np.float32)  # + 0.0: no -0.0
+
+
+def primitive_grid() -> list[tuple[str, float, int]]:
+    """The 7 x 5 x 8 = 280 (kind, height m, rotation deg) variants of the primitive sweep."""
+    return [(k, h, a) for k in PRIMITIVES for h in PRIMITIVE_HEIGHTS for a in PRIMITIVE_ROTATIONS]

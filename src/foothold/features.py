@@ -1,0 +1,210 @@
+"""Foothold features K1..K4 of a terrain grid map (paper §3.2, eqs. (1)-(5); SPEC §3).
+
+For cell (i, j) of a height grid ``z[row, col]`` (metres; row = +y, col = +x, square cells of
+``cell`` metres) and its 8 neighbours, taken counter-clockwise from east,
+
+    E, NE, N, NW, W, SW, S, SE   = (drow, dcol) (0,1) (1,1) (1,0) (1,-1) (0,-1) (-1,-1) (-1,0) (-1,1)
+
+* K1 (1) = sum_8 (z_ij - z_nb)   (m): positive on top edges and peaks, negative in holes;
+* K2 (2) = sum_8 |z_ij - z_nb|   (m): zero only on flat ground;
+* K3 (3)-(4) = alpha = arccos(n . f / |n||f|) (rad), the angle between the foot-movement vector
+  ``f`` (world frame) and the normal ``n`` of the part of the surface that f points into: the 5
+  consecutive neighbours centred on the neighbour whose direction is nearest to the xy direction
+  of f give s_k = p_k - p_ij = (dcol * cell, drow * cell, dz) (m), k = 1..5, and
+  n = sum_{k=1..4} s_k x s_{k+1}. Consecutive neighbours turn counter-clockwise, so the z part of
+  every s_k x s_{k+1} is cell^2 (times 1 or 2) whatever the heights: n points upward by
+  construction. Flat ground with horizontal f gives pi/2; a plane rising along f with slope s
+  gives pi/2 + atan(s) (alpha near pi: the surface faces the motion, good support).
+  f with no horizontal part (|f_xy| <= 1e-6 |f|, e.g. a vertical push) has no direction to pick
+  a sector by: n is then the full ring, sum of all 8 cyclic s_k x s_{k+1} (the mean normal, so a
+  downward f on flat ground gives pi). f = 0 has no angle: the public functions reject it; under
+  tracing (where they cannot check) it yields pi/2.
+* K4 (5) = horizontal distance (m) of a cell from the centre of the local map (``k4_map``).
+
+Border: the grid is extended by edge (replicate) padding of one cell, so a border cell sees its
+missing neighbours at its own edge height (as if the terrain continued flat outward); nothing
+ever wraps around.
+
+One per-cell function (``_cell_k123``) computes K1..K3 from a cell's height and its 8 neighbour
+heights; ``feature_maps`` vmaps it over every cell of a grid (jitted; vmappable over terrains and
+over f) and ``cell_features`` over gathered cells with one f per cell (what the trials use).
+``feature_maps_numpy`` is an independent plain-numpy transcription kept as the test reference.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from foothold.terrain import TerrainError, validate_cell, validate_heights
+
+# Neighbour offsets (drow, dcol), counter-clockwise from east: E, NE, N, NW, W, SW, S, SE.
+RING_OFFSETS = ((0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1))
+_RING_DROW = np.array([o[0] for o in RING_OFFSETS], dtype=np.float32)
+_RING_DCOL = np.array([o[1] for o in RING_OFFSETS], dtype=np.float32)
+# Unit xy directions of the neighbours. The diagonal components are the same float (sqrt 0.5)
+# up to sign, so rotating f by 90 deg permutes the scores exactly (rotation equivariance).
+_H = np.float32(np.sqrt(0.5))
+_RING_UX = np.array([1, _H, 0, -_H, -1, -_H, 0, _H], dtype=np.float32)
+_RING_UY = np.array([0, _H, 1, _H, 0, -_H, -1, -_H], dtype=np.float32)
+VERTICAL_F_TOL = 1e-6  # |f_xy| <= this * |f|: f counts as vertical (full-ring normal)
+
+
+class FeatureError(ValueError):
+    """Feature inputs are malformed (f not a finite non-zero 3-vector, cells off the grid, ...)."""
+
+
+class FeatureMaps(NamedTuple):
+    k1: jax.Array  # m, z's shape
+    k2: jax.Array  # m
+    k3: jax.Array  # rad, in [0, pi]
+
+
+def _sector_pairs(f: jax.Array) -> jax.Array:
+    """(8,) weights of the cyclic pairs (k, k+1) that enter n for movement vector f (3,)."""
+    score = _RING_UX * f[0] + _RING_UY * f[1]  # cos of the angle to each neighbour, times |f_xy|
+    nearest = jnp.argmax(score)
+    # pairs nearest-2 .. nearest+1 join the 5 neighbours nearest-2 .. nearest+2
+    in_sector = (jnp.arange(8) - nearest + 2) % 8 < 4
+    horizontal = jnp.hypot(f[0], f[1]) > VERTICAL_F_TOL * jnp.linalg.norm(f)
+    return jnp.where(horizontal, in_sector, True).astype(jnp.float32)
+
+
+def _cell_k123(center: jax.Array, ring: jax.Array, cell: jax.Array, f: jax.Array) -> jax.Array:
+    """K1, K2, K3 (3,) of one cell: height ``center`` (m), neighbour heights ``ring`` (8,) in
+    RING_OFFSETS order, cell size (m), movement vector f (3,) world frame."""
+    dz = ring - center  # m
+    k1 = -jnp.sum(dz)
+    k2 = jnp.sum(jnp.abs(dz))
+    s = jnp.stack([_RING_DCOL * cell, _RING_DROW * cell, dz], axis=-1)  # (8, 3) m, world frame
+    pair_normals = jnp.cross(s, jnp.roll(s, -1, axis=0))  # row k: s_k x s_{k+1}, cyclic
+    n = jnp.sum(_sector_pairs(f)[:, None] * pair_normals, axis=0)
+    norm = jnp.linalg.norm(n) * jnp.linalg.norm(f)
+    cos_alpha = jnp.dot(n, f) / jnp.maximum(norm, jnp.finfo(jnp.float32).tiny)
+    k3 = jnp.arccos(jnp.clip(cos_alpha, -1.0, 1.0))
+    return jnp.stack([k1, k2, k3])
+
+
+def _pad(z: jax.Array) -> jax.Array:
+    return jnp.pad(z, 1, mode="edge")  # replicate the border; never wrap
+
+
+@jax.jit
+def _feature_maps(z: jax.Array, cell: jax.Array, f: jax.Array) -> FeatureMaps:
+    rows, cols = z.shape
+    zp = _pad(z)
+    ring = jnp.stack(
+        [zp[1 + dr: 1 + dr + rows, 1 + dc: 1 + dc + cols] for dr, dc in RING_OFFSETS]
+    )  # (8, rows, cols)
+    per_cell = jax.vmap(_cell_k123, in_axes=(0, 1, None, None))
+    k = per_cell(z.reshape(-1), ring.reshape(8, -1), cell, f).reshape(rows, cols, 3)
+    return FeatureMaps(k[..., 0], k[..., 1], k[..., 2])
+
+
+@jax.jit
+def _cell_features(z: jax.Array, cell: jax.Array, rc: jax.Array, f: jax.Array) -> jax.Array:
+    rows, cols = z.shape
+    zp = _pad(z)
+    r = jnp.clip(rc[:, 0], 0, rows - 1) + 1  # padded index; traced cells are clipped to the grid
+    c = jnp.clip(rc[:, 1], 0, cols - 1) + 1
+    ring = jnp.stack([zp[r + dr, c + dc] for dr, dc in RING_OFFSETS], axis=-1)  # (N, 8)
+    return jax.vmap(_cell_k123, in_axes=(0, 0, None, 0))(zp[r, c], ring, cell, f)
+
+
+def _is_traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _check_f(f, batch_shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(f, dtype=np.float64)
+    if arr.shape != batch_shape + (3,):
+        raise FeatureError(f"f must have shape {batch_shape + (3,)} (world-frame 3-vectors), "
+                           f"got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise FeatureError("f holds NaN/Inf")
+    if np.any(np.linalg.norm(arr, axis=-1) == 0):
+        raise FeatureError("f = 0 has no direction: K3 is undefined")
+    return arr.astype(np.float32)
+
+
+def feature_maps(z, cell: float, f) -> FeatureMaps:
+    """K1, K2, K3 maps (z's shape) of grid ``z`` (m) for one movement vector ``f`` (3,).
+
+    Jitted; ``jax.vmap`` over z (terrains of one shape) and/or f works. Concrete inputs are
+    checked first (TerrainError / FeatureError); traced ones cannot be and are used as they are.
+    """
+    if not _is_traced(z, cell, f):
+        z = validate_heights(z, min_size=1)
+        cell = validate_cell(cell)
+        f = _check_f(f, ())
+    return _feature_maps(jnp.asarray(z, jnp.float32), jnp.asarray(cell, jnp.float32),
+                         jnp.asarray(f, jnp.float32))
+
+
+def cell_features(z, cell: float, rc, f) -> jax.Array:
+    """K1..K3 (N, 3) of the cells ``rc`` (N, 2) int = (row, col) of grid z, with one movement
+    vector per cell ``f`` (N, 3). Same per-cell formula as :func:`feature_maps`."""
+    if not _is_traced(z, cell, rc, f):
+        z = validate_heights(z, min_size=1)
+        cell = validate_cell(cell)
+        rc = np.asarray(rc)
+        if rc.ndim != 2 or rc.shape[1] != 2 or not np.issubdtype(rc.dtype, np.integer):
+            raise FeatureError(f"rc must be an (N, 2) integer array of (row, col), got "
+                               f"{rc.dtype} {rc.shape}")
+        off = (rc < 0) | (rc >= np.array(z.shape))
+        if off.any():
+            raise FeatureError(f"cell {rc[np.argwhere(off)[0][0]].tolist()} lies off the "
+                               f"{z.shape} grid")
+        f = _check_f(f, (rc.shape[0],))
+    return _cell_features(jnp.asarray(z, jnp.float32), jnp.asarray(cell, jnp.float32),
+                          jnp.asarray(rc, jnp.int32), jnp.asarray(f, jnp.float32))
+
+
+def k4_map(shape: tuple[int, int], cell: float, center_rc) -> jax.Array:
+    """K4 (5): horizontal distance (m) of every cell of a ``shape`` grid from cell
+    ``center_rc`` = (row, col) (the nominal foothold, centre of the local map)."""
+    rows, cols = (int(v) for v in shape)
+    if rows < 1 or cols < 1:
+        raise TerrainError(f"k4_map: shape must be positive, got {shape}")
+    if not _is_traced(cell):
+        cell = validate_cell(cell)
+    center = jnp.asarray(center_rc, jnp.float32)
+    dy = (jnp.arange(rows, dtype=jnp.float32) - center[0])[:, None] * cell
+    dx = (jnp.arange(cols, dtype=jnp.float32) - center[1])[None, :] * cell
+    return jnp.hypot(dx, dy)
+
+
+# --- plain numpy reference (tests, benchmark) ---------------------------------------------
+
+
+def feature_maps_numpy(z: np.ndarray, cell: float, f) -> FeatureMaps:
+    """Straightforward vectorised numpy transcription of eqs. (1)-(4) (float64), for reference.
+
+    Picks the sector by the angle of f (atan2) instead of the jitted version's direction scores,
+    so the two agree except for f exactly half-way between two neighbour directions.
+    """
+    z = validate_heights(z, min_size=1).astype(np.float64)
+    cell = validate_cell(cell)
+    f = _check_f(f, ()).astype(np.float64)
+    rows, cols = z.shape
+    zp = np.pad(z, 1, mode="edge")
+    ring = np.stack([zp[1 + dr: 1 + dr + rows, 1 + dc: 1 + dc + cols] for dr, dc in RING_OFFSETS])
+    k1 = np.sum(z - ring, axis=0)
+    k2 = np.sum(np.abs(z - ring), axis=0)
+    if np.hypot(f[0], f[1]) > VERTICAL_F_TOL * np.linalg.norm(f):
+        nearest = int(np.round(np.arctan2(f[1], f[0]) / (np.pi / 4))) % 8
+        pairs = [(nearest + k) % 8 for k in range(-2, 2)]
+    else:
+        pairs = list(range(8))
+    n = np.zeros((rows, cols, 3))
+    for k in pairs:
+        a, b = RING_OFFSETS[k], RING_OFFSETS[(k + 1) % 8]
+        s_a = np.stack(np.broadcast_arrays(a[1] * cell, a[0] * cell, ring[k] - z), axis=-1)
+        s_b = np.stack(np.broadcast_arrays(b[1] * cell, b[0] * cell, ring[(k + 1) % 8] - z), axis=-1)
+        n += np.cross(s_a, s_b)
+    cos_alpha = (n @ f) / (np.linalg.norm(n, axis=-1) * np.linalg.norm(f))
+    k3 = np.arccos(np.clip(cos_alpha, -1.0, 1.0))
+    return FeatureMaps(k1, k2, k3)
