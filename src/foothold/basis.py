@@ -1,0 +1,230 @@
+"""Evolved polynomial basis and its Gram least squares (paper §4.2, eqs. (6)-(13), SPEC §5).
+
+The decision surface is P(K) = c_0 + sum_{i=1..m} c_i phi_i(K) (6), with phi_0 = 1 as the paper's
+i = 0 term. Each phi_i is a product over the features, phi_i = prod_j f_ij(K_j) (10), and each
+factor is one of the three families
+
+    POWER (11): (K - a)^round(b)      SIN (12): sin(b K - a)      EXP (13): exp(-b (K - a))
+
+A *gene* is one phi_i: per feature (type, a, b). A genome is ``Genes(kind, a, b)``, arrays of
+shape (m, d). Features enter the basis normalised to [-1, 1] by the feature bounds seen in
+learning (``FeatureBounds``): this is the paper's "bounds of a from the K ranges" expressed once
+for all features (K1, K2 are metres of order 0.01-0.1, K3 radians of order 1), so the same bounds
+on a and b make sense for every feature.
+
+The coefficients c solve the Gram system G c = V^T r (7)-(9) in float64, never through an
+explicit inverse: columns are scaled to unit norm, non-finite rows never reach LAPACK (it can hang
+on inf), and a ridge is added, recorded and warned about when the scaled Gram matrix is
+ill-conditioned; then a Cholesky solve. The same ``solve_gram`` runs for one problem
+(``least_squares``) and, under ``vmap``, for a whole EA population (``population_fitness``).
+MJX cannot run with jax_enable_x64, so float64 is scoped with ``jax.enable_x64(True)`` around
+the calls into this module instead of being switched on globally.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+TYPES = ("power", "sin", "exp")  # paper eqs. (11), (12), (13)
+POWER, SIN, EXP = 0, 1, 2
+DEFAULT_MAX_CONDITION = 1e12  # of the column-scaled Gram matrix; float64 keeps ~4 digits there
+
+
+class BasisError(ValueError):
+    """Genes, features or a least-squares problem are malformed (shapes, types, no finite rows)."""
+
+
+class IllConditionedWarning(UserWarning):
+    """The scaled Gram matrix exceeded the allowed condition number; a ridge was added."""
+
+
+class Genes(NamedTuple):
+    """One genome: ``m`` genes x ``d`` features. ``kind`` in {POWER, SIN, EXP}; ``a``, ``b`` in
+    normalised feature units (see module docstring). Leading batch axes are allowed."""
+
+    kind: jax.Array  # (..., m, d) int32
+    a: jax.Array  # (..., m, d) float
+    b: jax.Array  # (..., m, d) float, >= 0
+
+
+class FeatureBounds(NamedTuple):
+    """Per-feature range seen in learning (K1, K2 in m; K3 in rad); maps K to [-1, 1]."""
+
+    low: np.ndarray  # (d,)
+    high: np.ndarray  # (d,)
+
+    @classmethod
+    def from_data(cls, K: np.ndarray) -> "FeatureBounds":
+        K = np.asarray(K, dtype=np.float64)
+        if K.ndim != 2 or not np.isfinite(K).all():
+            raise BasisError(f"feature bounds need finite (N, d) features, got shape {K.shape}")
+        low, high = K.min(axis=0), K.max(axis=0)
+        pad = np.where(high > low, 0.0, 0.5)  # a constant feature still gets a non-zero range
+        return cls(low=low - pad, high=high + pad)
+
+    def normalise(self, K):
+        low = jnp.asarray(self.low, dtype=K.dtype)
+        high = jnp.asarray(self.high, dtype=K.dtype)
+        return 2.0 * (K - low) / (high - low) - 1.0
+
+    def contains(self, K, *, tolerance: float = 0.0):
+        """True where every feature of K lies inside the learned bounds (K: (..., d))."""
+        span = np.asarray(self.high) - np.asarray(self.low)
+        low = jnp.asarray(self.low - tolerance * span, dtype=K.dtype)
+        high = jnp.asarray(self.high + tolerance * span, dtype=K.dtype)
+        return jnp.all((K >= low) & (K <= high), axis=-1)
+
+
+def validate_genes(genes: Genes, d: int | None = None) -> Genes:
+    """Host-side check of a genome before anything is compiled; returns numpy arrays."""
+    kind = np.asarray(genes.kind)
+    a = np.asarray(genes.a, dtype=np.float64)
+    b = np.asarray(genes.b, dtype=np.float64)
+    if kind.ndim < 2 or kind.shape != a.shape or kind.shape != b.shape:
+        raise BasisError(f"genes need equal (m, d) shapes, got {kind.shape}, {a.shape}, {b.shape}")
+    if d is not None and kind.shape[-1] != d:
+        raise BasisError(f"genes are for {kind.shape[-1]} features, data has {d}")
+    if not np.isin(kind, (POWER, SIN, EXP)).all():
+        raise BasisError(f"gene types must be in {{0, 1, 2}} = {TYPES}")
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise BasisError("gene parameters a, b must be finite")
+    if (b < 0).any():
+        raise BasisError("gene parameter b must be >= 0 (paper: small and positive)")
+    return Genes(kind.astype(np.int32), a, b)
+
+
+def factor(kind, a, b, x):
+    """f(x) of one gene and feature, eqs. (11)-(13); ``x`` normalised, broadcasts."""
+    power = jnp.power(x - a, jnp.round(b))  # integral exponent: fine for negative bases
+    sine = jnp.sin(b * x - a)
+    expo = jnp.exp(-b * (x - a))
+    return jnp.where(kind == POWER, power, jnp.where(kind == SIN, sine, expo))
+
+
+def design_matrix(genes: Genes, Kn):
+    """V (9) with the constant column first: (N, m + 1) for normalised features Kn (N, d)."""
+    f = factor(genes.kind[None], genes.a[None], genes.b[None], Kn[:, None, :])  # (N, m, d)
+    phi = jnp.prod(f, axis=-1)
+    return jnp.concatenate([jnp.ones_like(phi[:, :1]), phi], axis=1)
+
+
+def design_matrix_levels(genes: Genes, levels, index):
+    """V for points whose feature j takes only the values ``levels[j]`` (d, L): point n has
+    ``Kn[n, j] = levels[j, index[n, j]]``. Cell means pf sit on a grid, so the factors are
+    evaluated on L values per feature instead of N: same V, far fewer transcendentals."""
+    f = factor(genes.kind[:, :, None], genes.a[:, :, None], genes.b[:, :, None], levels[None])
+    d = levels.shape[0]
+    phi = f[:, 0, index[:, 0]]  # (m, N)
+    for j in range(1, d):
+        phi = phi * f[:, j, index[:, j]]
+    return jnp.concatenate([jnp.ones_like(phi[:1]), phi], axis=0).T
+
+
+class GramSolution(NamedTuple):
+    coef: jax.Array  # (m + 1,) for the unscaled columns of V
+    ridge: jax.Array  # ridge added to the unit-diagonal scaled Gram matrix (0 when not needed)
+    condition: jax.Array  # condition number of the scaled Gram matrix before the ridge
+    ok: jax.Array  # False when a weighted row of V was non-finite or G overflowed
+
+
+def solve_gram(V, r, weight, active=None, *, max_condition: float = DEFAULT_MAX_CONDITION):
+    """Weighted least squares  min sum_n w_n (V_n c - r_n)^2  through the Gram system (7)-(8).
+
+    ``weight`` (N,) >= 0 (0 drops a row: held-out points, padding). ``active`` (m + 1,) bool
+    masks columns out (their coefficient is 0). Jittable and vmappable; run it in float64.
+    Non-finite values are replaced before any LAPACK call and reported through ``ok``.
+    """
+    n_cols = V.shape[1]
+    active = jnp.ones(n_cols, bool) if active is None else active
+    used = weight > 0
+    finite_rows = jnp.all(jnp.isfinite(V), axis=1) | ~used
+    ok = jnp.all(finite_rows) & jnp.all(jnp.isfinite(r) | ~used)
+    sqrt_w = jnp.sqrt(jnp.where(used, weight, 0.0))
+    Vw = jnp.where(jnp.isfinite(V) & used[:, None] & active[None], V, 0.0) * sqrt_w[:, None]
+    rw = jnp.where(used & jnp.isfinite(r), r, 0.0) * sqrt_w
+    G = Vw.T @ Vw
+    h = Vw.T @ rw
+    ok = ok & jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(h))
+    G = jnp.where(jnp.isfinite(G), G, 0.0)
+    h = jnp.where(jnp.isfinite(h), h, 0.0)
+    # Column scaling to a unit diagonal; empty or masked columns become identity rows (c = 0).
+    diag = jnp.diag(G)
+    live = active & (diag > 0)
+    scale = jnp.where(live, jnp.sqrt(jnp.where(live, diag, 1.0)), 1.0)
+    Gs = G / scale[:, None] / scale[None, :]
+    Gs = jnp.where(live[:, None] & live[None, :], Gs, 0.0) + jnp.diag(jnp.where(live, 0.0, 1.0))
+    hs = jnp.where(live, h / scale, 0.0)
+    eig = jnp.linalg.eigvalsh(Gs)
+    eig_min, eig_max = jnp.maximum(eig[0], 0.0), eig[-1]
+    condition = eig_max / jnp.maximum(eig_min, jnp.finfo(Gs.dtype).tiny)
+    # The smallest ridge that brings the condition number down to max_condition.
+    ridge = jnp.where(
+        condition > max_condition,
+        jnp.maximum((eig_max - max_condition * eig_min) / (max_condition - 1.0), 0.0),
+        0.0,
+    )
+    L = jnp.linalg.cholesky(Gs + ridge * jnp.eye(n_cols, dtype=Gs.dtype))
+    y = jax.scipy.linalg.solve_triangular(L, hs, lower=True)
+    cs = jax.scipy.linalg.solve_triangular(L.T, y, lower=False)
+    coef = jnp.where(live, cs / scale, 0.0)
+    ok = ok & jnp.all(jnp.isfinite(coef))
+    return GramSolution(jnp.where(ok, coef, 0.0), ridge, condition, ok)
+
+
+class LeastSquaresResult(NamedTuple):
+    coef: np.ndarray  # (n_cols,) float64
+    ridge: float  # ridge on the scaled Gram matrix, 0.0 when well-conditioned
+    condition: float  # condition number of the scaled Gram matrix
+    dropped_rows: int  # rows left out because V or r held inf/NaN there
+    residual_norm: float  # ||V c - r|| over the rows used
+
+
+@functools.partial(jax.jit, static_argnames=("max_condition",))
+def _solve_gram_jit(V, r, weight, max_condition):
+    return solve_gram(V, r, weight, max_condition=max_condition)
+
+
+def least_squares(V, r, *, max_condition: float = DEFAULT_MAX_CONDITION) -> LeastSquaresResult:
+    """Solves min ||V c - r||_2 in float64 on the CPU (Gram + Cholesky, scaled columns).
+
+    Rows holding inf/NaN are dropped on the host before anything reaches LAPACK, with a
+    warning; an ill-conditioned system gets a ridge, an ``IllConditionedWarning`` and a record
+    in the result. Raises ``BasisError`` when no finite row is left.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    r = np.asarray(r, dtype=np.float64)
+    if V.ndim != 2 or V.shape[0] < 1 or V.shape[1] < 1:
+        raise BasisError(f"V must be a non-empty (N, m) matrix, got shape {V.shape}")
+    if r.shape != (V.shape[0],):
+        raise BasisError(f"r must be (N,) = ({V.shape[0]},), got shape {r.shape}")
+    if not max_condition > 1:
+        raise BasisError(f"max_condition must be > 1, got {max_condition}")
+    finite = np.isfinite(V).all(axis=1) & np.isfinite(r)
+    dropped = int((~finite).sum())
+    if not finite.any():
+        raise BasisError("least squares: every row of V or r holds inf/NaN")
+    if dropped:
+        warnings.warn(f"least squares: {dropped} row(s) with inf/NaN left out", stacklevel=2)
+    V_clean = np.where(finite[:, None], V, 0.0)  # no inf ever crosses into jax/LAPACK
+    r_clean = np.where(finite, r, 0.0)
+    with jax.enable_x64(True):
+        sol = _solve_gram_jit(V_clean, r_clean, finite.astype(np.float64), float(max_condition))
+        coef = np.asarray(sol.coef, dtype=np.float64)
+        ridge, condition, ok = float(sol.ridge), float(sol.condition), bool(sol.ok)
+    if not ok:
+        raise BasisError("least squares: the Gram system overflowed (values of V too large)")
+    if ridge > 0:
+        warnings.warn(
+            f"least squares: scaled Gram matrix condition {condition:.3g} > {max_condition:.3g}; "
+            f"ridge {ridge:.3g} added",
+            IllConditionedWarning,
+            stacklevel=2,
+        )
+    residual = V_clean[finite] @ coef - r_clean[finite]
+    return LeastSquaresResult(coef, ridge, condition, dropped, float(np.linalg.norm(residual)))
