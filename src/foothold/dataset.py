@@ -37,7 +37,7 @@ from foothold import runs
 MANIFEST_NAME = "manifest.json"
 DATASET_FORMAT = "foothold.dataset/1"
 N_FEET = 6
-_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # earliest zip timestamp: shards carry no wall-clock time
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # earliest zip timestamp, explicit: shards carry no wall-clock time
 
 
 class DatasetError(ValueError):
