@@ -1,0 +1,321 @@
+"""Primitive sweep (paper §4.1, second strategy): stance trials on ground primitives -> dataset.
+
+Every trial puts all six feet on copies of one primitive variant (kind, height, rotation; the
+280 variants of ``foothold.terrain.primitive_grid``), each foot at its own offset from its copy's
+centre, and runs the tripod stance phases of ``foothold.trials.run_trials`` with the trunk moving
+along one of a few directions. Each foot gives one sample (K1..K4, slippage, status).
+
+Foot offsets are drawn with a seeded ``np.random.Generator`` as a Latin hypercube over a square
+around the primitive's centre, jointly for all feet and trials of a variant, so each variant's
+samples cover its whole feature (top, edges, flanks, foot of the slope) rather than clustering.
+
+The sweep plan (which variant, offsets and direction each trial gets) is fixed by the config and
+seed before anything runs. Trials then run shard by shard (``shard_trials`` per batch, the last
+shard padded with copies of a real trial so every batch has one shape), and each finished shard
+is written atomically and recorded in ``manifest.json`` with its sha256. ``resume=True`` keeps
+every shard whose checksum still matches and computes the rest, so an interrupted sweep ends with
+the same bytes as an uninterrupted one; a folder holding another config is refused
+(``foothold.runs.RunError``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+
+from foothold import dataset, runs, terrain, trials
+
+N_FEET = dataset.N_FEET
+
+
+class SweepConfigError(ValueError):
+    """A sweep config (or the arguments to a sweep) is invalid."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SweepConfig:
+    """Primitive sweep: variants x directions x repeats trials, six foot samples each."""
+
+    seed: int = 0
+    # None: all 280 variants of primitive_grid(); n: a seeded subset of n (small presets only).
+    n_variants: int | None = None
+    # Trunk motion directions, degrees from world +x (counter-clockwise).
+    directions_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    # Trials per (variant, direction); each trial draws fresh offsets for its six feet.
+    repeats: int = 5
+    # Feet land in the square |dx|, |dy| <= offset_extent (m) around their primitive's centre;
+    # the primitive patch is 0.105 m wide, its feature lies within about +-0.03 m of the centre.
+    offset_extent: float = 0.03
+    # Trials per shard, which is also the batch size handed to run_trials (one compiled shape).
+    shard_trials: int = 560
+    trial: trials.TrialConfig = dataclasses.field(default_factory=trials.TrialConfig)
+
+    def __post_init__(self) -> None:
+        n_grid = len(terrain.primitive_grid())
+        if self.n_variants is not None and not 1 <= self.n_variants <= n_grid:
+            raise SweepConfigError(f"n_variants must be in 1..{n_grid} or None, got {self.n_variants}")
+        if not self.directions_deg or not all(math.isfinite(d) for d in self.directions_deg):
+            raise SweepConfigError(f"directions_deg must be finite and non-empty, got {self.directions_deg}")
+        if self.repeats < 1:
+            raise SweepConfigError(f"repeats must be >= 1, got {self.repeats}")
+        if not 0.0 < self.offset_extent <= 0.05:
+            raise SweepConfigError(f"offset_extent must be in (0, 0.05] m, got {self.offset_extent}")
+        if self.shard_trials < 1:
+            raise SweepConfigError(f"shard_trials must be >= 1, got {self.shard_trials}")
+
+    @property
+    def n_trials(self) -> int:
+        n_variants = len(terrain.primitive_grid()) if self.n_variants is None else self.n_variants
+        return n_variants * len(self.directions_deg) * self.repeats
+
+    @property
+    def n_shards(self) -> int:
+        return -(-self.n_trials // self.shard_trials)
+
+
+_EIGHT_DIRECTIONS = tuple(45.0 * i for i in range(8))
+
+PRESETS: dict[str, SweepConfig] = {
+    # CI: 16 variants x 2 directions x 1 = 32 trials in 2 shards of 16 (one batch shape).
+    "quick": SweepConfig(n_variants=16, directions_deg=(0.0, 180.0), repeats=1, shard_trials=16),
+    # Paper scale: 280 x 4 x 5 = 5,600 trials = 33,600 foot samples in 10 shards.
+    "paper": SweepConfig(),
+    # GPU: 280 x 8 x 16 = 35,840 trials = 215,040 samples in 8 batches of 4,480 worlds.
+    "gpu": SweepConfig(directions_deg=_EIGHT_DIRECTIONS, repeats=16, shard_trials=4480),
+}
+
+
+def preset(name: str) -> SweepConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise SweepConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+class SweepPlan(NamedTuple):
+    """What every trial of a sweep gets, fixed by config and seed (T = number of trials)."""
+
+    variant: np.ndarray  # (T,) int, index into terrain.primitive_grid()
+    kind: np.ndarray  # (T,) int8, index into terrain.PRIMITIVES
+    height: np.ndarray  # (T,) float32, m
+    rotation: np.ndarray  # (T,) float32, deg
+    direction: np.ndarray  # (T, 2) float32, unit xy, world frame
+    offset: np.ndarray  # (T, 6, 2) float32, m, foot offset from its primitive's centre
+
+
+def latin_square_offsets(rng: np.random.Generator, n: int, extent: float) -> np.ndarray:
+    """(n, 2) points in [-extent, extent]^2, one per row and one per column stratum of n x n."""
+    strata = np.stack([rng.permutation(n), rng.permutation(n)], axis=-1)
+    unit = (strata + rng.random((n, 2))) / n  # [0, 1)
+    return (2.0 * unit - 1.0) * extent
+
+
+def plan_sweep(config: SweepConfig) -> SweepPlan:
+    """The full sweep, variant-major, then direction, then repeat."""
+    rng = np.random.default_rng(config.seed)
+    grid = terrain.primitive_grid()
+    if config.n_variants is None:
+        chosen = np.arange(len(grid))
+    else:
+        chosen = np.sort(rng.choice(len(grid), size=config.n_variants, replace=False))
+    angles = np.deg2rad(np.asarray(config.directions_deg, dtype=np.float64))
+    unit_dirs = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    per_variant = len(angles) * config.repeats
+    variant, direction, offset = [], [], []
+    for v in chosen:
+        feet = latin_square_offsets(rng, per_variant * N_FEET, config.offset_extent)
+        offset.append(feet.reshape(per_variant, N_FEET, 2))
+        variant.append(np.full(per_variant, v))
+        direction.append(np.repeat(unit_dirs, config.repeats, axis=0))
+    variant_arr = np.concatenate(variant)
+    kind_index = {name: i for i, name in enumerate(terrain.PRIMITIVES)}
+    return SweepPlan(
+        variant=variant_arr,
+        kind=np.asarray([kind_index[grid[v][0]] for v in variant_arr], dtype=np.int8),
+        height=np.asarray([grid[v][1] for v in variant_arr], dtype=np.float32),
+        rotation=np.asarray([grid[v][2] for v in variant_arr], dtype=np.float32),
+        direction=np.concatenate(direction).astype(np.float32),
+        offset=np.concatenate(offset).astype(np.float32),
+    )
+
+
+def shard_rows(n_trials: int, shard_trials: int, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Plan rows of shard ``index`` padded to ``shard_trials`` with its last real row; valid mask."""
+    start = index * shard_trials
+    if not 0 <= start < n_trials:
+        raise SweepConfigError(f"shard {index} is outside a sweep of {n_trials} trials")
+    real = np.arange(start, min(start + shard_trials, n_trials))
+    rows = np.concatenate([real, np.full(shard_trials - real.size, real[-1])])
+    return rows, np.arange(shard_trials) < real.size
+
+
+def shard_arrays(plan: SweepPlan, rows: np.ndarray, valid: np.ndarray, batch: Any, result: Any) -> dict[str, np.ndarray]:
+    """Shard fields (dataset.TRIAL_FIELDS) from the plan rows and their trial results.
+
+    A sample with a NaN/Inf anywhere in its results is flagged ``nonfinite`` (if run_trials
+    called it ok), never dropped; the other samples of the batch keep their values.
+    """
+    arrays = {
+        "trial": np.where(valid, rows, -1).astype(np.int64),
+        "kind": plan.kind[rows],
+        "height": plan.height[rows],
+        "rotation": plan.rotation[rows],
+        "direction": plan.direction[rows],
+        "offset": plan.offset[rows],
+        "foothold": np.asarray(batch.footholds, dtype=np.float32),
+        "p_start": np.asarray(result.p_start, dtype=np.float32),
+        "p_end": np.asarray(result.p_end, dtype=np.float32),
+        "f": np.asarray(result.f, dtype=np.float32),
+        "slippage": np.asarray(result.slippage, dtype=np.float32),
+        "features": np.asarray(result.features, dtype=np.float32),
+        "status": np.asarray(result.status, dtype=np.int8),
+    }
+    bad = dataset.nonfinite_samples(arrays)
+    ok = arrays["status"] == trials.STATUS["ok"]
+    arrays["status"] = np.where(bad & ok, np.int8(trials.STATUS["nonfinite"]), arrays["status"]).astype(np.int8)
+    return arrays
+
+
+def resolve_backend(config: SweepConfig, backend: str = "auto") -> SweepConfig:
+    """``backend`` ("auto", "c", "mjx", ...) overrides the config's unless "auto"; "auto" itself
+    resolves to MJX-JAX on a GPU and MuJoCo C otherwise, so the recorded config (and its hash)
+    names the engine that made the data."""
+    name = config.trial.backend if backend == "auto" else backend
+    if name == "auto":
+        import jax
+
+        name = "mjx" if jax.default_backend() == "gpu" else "c"
+    return dataclasses.replace(config, trial=dataclasses.replace(config.trial, backend=name))
+
+
+RunBatch = Callable[[Any, Any], Any]  # (TrialBatch, TrialConfig) -> TrialResult
+
+
+def _new_manifest(config: SweepConfig) -> dict[str, Any]:
+    meta = runs.run_metadata()
+    return {
+        "format": dataset.DATASET_FORMAT,
+        "kind": "primitive_sweep",
+        "paper_section": "4.1 (second strategy: ground primitives)",
+        "schema": dataset.schema(),
+        "sample_fields": {k: {"unit": u, "doc": d} for k, (u, d) in dataset.SAMPLE_FIELDS.items()},
+        "primitives": list(terrain.PRIMITIVES),
+        "status_codes": dict(trials.STATUS),
+        "config": runs.to_jsonable(config),
+        "config_hash": runs.config_hash(config),
+        "seed": config.seed,
+        "backend": config.trial.backend,
+        "dt": getattr(config.trial, "dt", None),
+        "versions": meta["versions"],
+        "device": meta["device"],
+        "git_revision": meta["git_revision"],
+        "shard_trials": config.shard_trials,
+        "n_trials": config.n_trials,
+        "n_shards": config.n_shards,
+        "shards": [],
+        "shard_seconds": {},
+        "counts": dataset.summarise_counts([]),
+        "complete": False,
+    }
+
+
+def _kept_records(out: Path, manifest: dict[str, Any]) -> list[dict[str, Any]]:
+    """Shard records of an earlier run whose files still match their checksum."""
+    kept = []
+    for rec in manifest.get("shards", []):
+        path = out / rec["name"]
+        if path.exists() and dataset.file_sha256(path) == rec["sha256"]:
+            kept.append(rec)
+    return kept
+
+
+def collect_primitives(
+    config: SweepConfig | str,
+    out: str | os.PathLike,
+    *,
+    resume: bool = False,
+    backend: str = "auto",
+    max_shards: int | None = None,
+    progress: bool = True,
+    run_batch: RunBatch | None = None,
+    figures: bool = True,
+) -> Path:
+    """Runs (or resumes) the primitive sweep into run folder ``out``; returns the folder.
+
+    ``max_shards`` computes at most that many new shards in this call (the sweep stays
+    resumable); ``run_batch`` replaces ``trials.run_trials`` (tests inject faults through it).
+    When the last shard is written the manifest is marked complete and the sweep pictures
+    (slippage over (K1, K2), slippage by primitive and height) go into the folder.
+    """
+    config = preset(config) if isinstance(config, str) else config
+    if not isinstance(config, SweepConfig):
+        raise SweepConfigError(f"config must be a SweepConfig or a preset name, got {type(config).__name__}")
+    if max_shards is not None and max_shards < 0:
+        raise SweepConfigError(f"max_shards must be >= 0, got {max_shards}")
+    config = resolve_backend(config, backend)
+    plan = plan_sweep(config)  # host-side, before any compilation
+    out = runs.prepare_run(out, config, kind="sweep", resume=resume)
+    run_batch = run_batch or trials.run_trials
+
+    manifest = _new_manifest(config)
+    manifest_path = out / dataset.MANIFEST_NAME
+    if resume and manifest_path.exists():
+        old = dataset.read_manifest(out)
+        if old.get("config_hash") != manifest["config_hash"]:
+            raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {manifest['config_hash']}")
+        manifest["shards"] = _kept_records(out, old)
+        manifest["shard_seconds"] = {
+            k: v for k, v in old.get("shard_seconds", {}).items() if k in {r["name"] for r in manifest["shards"]}
+        }
+    done = {int(r["index"]) for r in manifest["shards"]}
+    todo = [i for i in range(config.n_shards) if i not in done]
+    if max_shards is not None:
+        todo = todo[:max_shards]
+
+    from tqdm.auto import tqdm
+
+    already = sum(int(r["n_valid"]) for r in manifest["shards"])
+    with tqdm(total=config.n_trials, initial=already, unit="trial", desc="primitive sweep",
+              disable=not progress, dynamic_ncols=True) as bar:
+        for index in todo:
+            rows, valid = shard_rows(config.n_trials, config.shard_trials, index)
+            variants = [terrain.primitive_grid()[v] for v in plan.variant[rows]]
+            batch = trials.primitive_batch(variants, plan.offset[rows], plan.direction[rows])
+            tic = time.perf_counter()
+            result = run_batch(batch, config.trial)
+            seconds = time.perf_counter() - tic
+            record = dataset.write_shard(out, index, shard_arrays(plan, rows, valid, batch, result))
+            manifest["shards"] = sorted([*manifest["shards"], record._asdict()], key=lambda r: r["index"])
+            manifest["shard_seconds"][record.name] = round(seconds, 3)
+            manifest["counts"] = dataset.summarise_counts(manifest["shards"])
+            manifest["complete"] = len(manifest["shards"]) == config.n_shards
+            dataset.write_manifest(out, manifest)
+            bar.update(record.n_valid)
+            bar.set_postfix(shard=f"{len(manifest['shards'])}/{config.n_shards}",
+                            nonfinite=manifest["counts"]["nonfinite_samples"])
+
+    manifest["counts"] = dataset.summarise_counts(manifest["shards"])
+    manifest["complete"] = len(manifest["shards"]) == config.n_shards
+    dataset.write_manifest(out, manifest)
+    if manifest["complete"] and figures:
+        write_figures(out)
+    return out
+
+
+def write_figures(out: str | os.PathLike) -> list[Path]:
+    """Sweep pictures into the run folder (paper Fig. 6 point cloud; slippage by primitive)."""
+    from foothold import plots
+
+    out = Path(out)
+    samples = dataset.load_samples(out)
+    names = dataset.read_manifest(out)["primitives"]
+    paths = [out / "slippage_k1_k2.png", out / "slippage_by_primitive.png"]
+    plots.slippage_cloud(samples, paths[0])
+    plots.slippage_by_primitive(samples, paths[1], kind_names=names)
+    return paths
