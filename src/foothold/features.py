@@ -73,19 +73,54 @@ def _sector_pairs(f: jax.Array) -> jax.Array:
     return jnp.where(horizontal, in_sector, True).astype(jnp.float32)
 
 
-def _cell_k123(center: jax.Array, ring: jax.Array, cell: jax.Array, f: jax.Array) -> jax.Array:
-    """K1, K2, K3 (3,) of one cell: height ``center`` (m), neighbour heights ``ring`` (8,) in
-    RING_OFFSETS order, cell size (m), movement vector f (3,) world frame."""
-    dz = ring - center  # m
-    k1 = -jnp.sum(dz)
-    k2 = jnp.sum(jnp.abs(dz))
-    s = jnp.stack([_RING_DCOL * cell, _RING_DROW * cell, dz], axis=-1)  # (8, 3) m, world frame
-    pair_normals = jnp.cross(s, jnp.roll(s, -1, axis=0))  # row k: s_k x s_{k+1}, cyclic
-    n = jnp.sum(_sector_pairs(f)[:, None] * pair_normals, axis=0)
-    norm = jnp.linalg.norm(n) * jnp.linalg.norm(f)
-    cos_alpha = jnp.dot(n, f) / jnp.maximum(norm, jnp.finfo(jnp.float32).tiny)
-    k3 = jnp.arccos(jnp.clip(cos_alpha, -1.0, 1.0))
-    return jnp.stack([k1, k2, k3])
+def _sector_normal_coefficients(cell: jax.Array, f: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """n = sum_k w_k s_k x s_{k+1} is linear in the height differences dz (the xy parts of s_k
+    are fixed): n = (cx . dz, cy . dz, nz). Returns cx (8,), cy (8,) and nz for f's sector."""
+    w = _sector_pairs(f)
+    a = _RING_DCOL * cell  # x part of s_k, m
+    b = _RING_DROW * cell  # y part of s_k, m
+    a_next, b_next = jnp.roll(a, -1), jnp.roll(b, -1)  # of s_{k+1}
+    # x of s_k x s_{k+1} = b_k dz_{k+1} - dz_k b_{k+1}; y = dz_k a_{k+1} - a_k dz_{k+1}
+    cx = jnp.roll(w * b, 1) - w * b_next
+    cy = w * a_next - jnp.roll(w * a, 1)
+    nz = jnp.sum(w * (a * b_next - b * a_next))  # > 0: consecutive neighbours turn CCW
+    return cx, cy, nz
+
+
+# Abramowitz & Stegun 4.4.46: arccos(x) = sqrt(1 - x) * poly(x) on [0, 1], |error| <= 2e-8 rad.
+# XLA:CPU's float32 arccos costs ~4x the rest of the feature maps together; this is as exact in
+# float32 (max 4e-7 rad against float64 numpy, jnp.arccos 3e-7) and vectorises.
+_ACOS_POLY = (1.5707963050, -0.2145988016, 0.0889789874, -0.0501743046, 0.0308918810,
+              -0.0170881256, 0.0066700901, -0.0012624911)
+
+
+def _arccos(x: jax.Array) -> jax.Array:
+    a = jnp.abs(x)
+    p = jnp.float32(_ACOS_POLY[-1])
+    for coefficient in _ACOS_POLY[-2::-1]:
+        p = p * a + jnp.float32(coefficient)
+    angle = jnp.sqrt(jnp.maximum(1.0 - a, 0.0)) * p
+    return jnp.where(x < 0, jnp.float32(np.pi) - angle, angle)
+
+
+def _cell_k123(center: jax.Array, ring: tuple[jax.Array, ...], cell: jax.Array,
+               f: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """K1, K2, K3 of one cell: height ``center`` (m), its 8 neighbour heights ``ring`` in
+    RING_OFFSETS order, cell size (m), movement vector f (3,) world frame.
+
+    The ring is a tuple of 8 scalars (not an (8,) array) so that, vmapped over cells, every
+    operation stays elementwise over the grid (XLA fuses it into one loop).
+    """
+    dz = [nb - center for nb in ring]  # m
+    k1 = -sum(dz)
+    k2 = sum(jnp.abs(d) for d in dz)
+    cx, cy, nz = _sector_normal_coefficients(cell, f)
+    nx = sum(cx[k] * dz[k] for k in range(8))  # n = sum_k s_k x s_{k+1}, m^2
+    ny = sum(cy[k] * dz[k] for k in range(8))
+    norm = jnp.sqrt(nx * nx + ny * ny + nz * nz) * jnp.linalg.norm(f)
+    cos_alpha = (nx * f[0] + ny * f[1] + nz * f[2]) / jnp.maximum(norm, jnp.finfo(jnp.float32).tiny)
+    k3 = _arccos(jnp.clip(cos_alpha, -1.0, 1.0))
+    return k1, k2, k3
 
 
 def _pad(z: jax.Array) -> jax.Array:
@@ -96,12 +131,9 @@ def _pad(z: jax.Array) -> jax.Array:
 def _feature_maps(z: jax.Array, cell: jax.Array, f: jax.Array) -> FeatureMaps:
     rows, cols = z.shape
     zp = _pad(z)
-    ring = jnp.stack(
-        [zp[1 + dr: 1 + dr + rows, 1 + dc: 1 + dc + cols] for dr, dc in RING_OFFSETS]
-    )  # (8, rows, cols)
-    per_cell = jax.vmap(_cell_k123, in_axes=(0, 1, None, None))
-    k = per_cell(z.reshape(-1), ring.reshape(8, -1), cell, f).reshape(rows, cols, 3)
-    return FeatureMaps(k[..., 0], k[..., 1], k[..., 2])
+    ring = tuple(zp[1 + dr: 1 + dr + rows, 1 + dc: 1 + dc + cols] for dr, dc in RING_OFFSETS)
+    per_cell = jax.vmap(jax.vmap(_cell_k123, in_axes=(0, 0, None, None)), in_axes=(0, 0, None, None))
+    return FeatureMaps(*per_cell(z, ring, cell, f))
 
 
 @jax.jit
@@ -110,8 +142,8 @@ def _cell_features(z: jax.Array, cell: jax.Array, rc: jax.Array, f: jax.Array) -
     zp = _pad(z)
     r = jnp.clip(rc[:, 0], 0, rows - 1) + 1  # padded index; traced cells are clipped to the grid
     c = jnp.clip(rc[:, 1], 0, cols - 1) + 1
-    ring = jnp.stack([zp[r + dr, c + dc] for dr, dc in RING_OFFSETS], axis=-1)  # (N, 8)
-    return jax.vmap(_cell_k123, in_axes=(0, 0, None, 0))(zp[r, c], ring, cell, f)
+    ring = tuple(zp[r + dr, c + dc] for dr, dc in RING_OFFSETS)  # 8 x (N,)
+    return jnp.stack(jax.vmap(_cell_k123, in_axes=(0, 0, None, 0))(zp[r, c], ring, cell, f), axis=-1)
 
 
 def _is_traced(*xs) -> bool:
