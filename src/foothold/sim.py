@@ -1,0 +1,311 @@
+"""Simulation backends for batched stance trials (SPEC §4, §8).
+
+One scene: the Ragno model of ``mjcf/ragno.xml`` plus one height-field geom covering a fixed
+world grid. Every world of a batch shares the compiled model; only ``hfield_data`` differs, and
+its vertical map is FIXED (``Z_MIN``, ``Z_ELEVATION``) so that the same normalised data mean the
+same metres in every world.
+
+Engines behind :func:`simulate` (open-loop joint targets in, recordings at marked steps out):
+
+- ``"c"``: MuJoCo C through ``mujoco.rollout`` (one MjModel per world, one thread per core);
+  the reference and the fast CPU path. Auto-reset on instability is disabled so that a world that
+  blows up shows NaN instead of silently restarting.
+- ``"mjx"``: MJX-JAX. ``vmap`` over an ``in_axes`` Model pytree in which only ``hfield_data`` is
+  batched; the time loop is one jitted ``lax.scan``. On XLA:CPU batches run in chunks of <= 64
+  (larger vmapped batches hang there), padded to one fixed shape so one compile serves all.
+- ``"warp"``: MJX with ``impl="warp"`` where ``warp`` is importable (not installed on the
+  development machine, so this path is untested there).
+- ``"auto"``: MJX-JAX when ``jax.default_backend() == "gpu"``, MuJoCo C otherwise.
+
+Only what trials need is recorded: foot centres and trunk pose at marked steps, the lowest trunk
+height and the largest tilt over the run, and a finiteness flag. Recorded step ``k`` holds the
+foot positions of the kinematics computed in step ``k`` (before its integration; MuJoCo's sensor
+convention) and the trunk pose after it, identically in both engines.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from foothold import robot
+from foothold.terrain import Terrain, TerrainError, to_hfield
+
+MJCF_PATH = Path(__file__).resolve().parents[2] / "mjcf" / "ragno.xml"
+Z_MIN = -0.05  # m, lowest height any trial world may hold
+Z_ELEVATION = 0.10  # m, so world heights span [-0.05, 0.05]
+HFIELD_BASE = 0.02  # m, depth of the hfield box below Z_MIN
+MJX_CPU_CHUNK = 64  # XLA:CPU hangs on vmapped MJX batches of 128 or more
+BACKENDS = ("auto", "c", "mjx", "warp")
+
+
+class BackendError(ValueError):
+    """Unknown backend or one that is not available here (e.g. warp not installed)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SimConfig:
+    """Physics settings of the trial scene (see docs/design/physics.md for the measurements)."""
+
+    dt: float = 0.002  # s, SPEC §1
+    friction: float = 0.6  # sliding friction of foot on terrain
+    solref: tuple[float, float] = (0.005, 1.0)  # contact time constant (s), damping ratio
+    solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
+    cone: str = "pyramidal"  # elliptic with impratio 10 was erratic on the prototype (SPEC §4)
+    impratio: float = 10.0
+    iterations: int = 10
+    ls_iterations: int = 5
+
+    def __post_init__(self):
+        if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
+            raise ValueError(f"dt must be in (0, 0.01] s, got {self.dt}")
+        if self.cone not in ("pyramidal", "elliptic"):
+            raise ValueError(f"cone must be 'pyramidal' or 'elliptic', got {self.cone!r}")
+        if self.friction <= 0 or self.impratio < 1:
+            raise ValueError("friction must be > 0 and impratio >= 1")
+        if self.solref[0] < 2 * self.dt:
+            raise ValueError(f"solref time constant {self.solref[0]} s is below 2 dt = {2 * self.dt} s")
+
+
+class Recording(NamedTuple):
+    """What a batched rollout returns (B worlds, M marked steps)."""
+
+    feet: np.ndarray  # (B, M, 6, 3) foot centres, world frame, m
+    trunk_pos: np.ndarray  # (B, M, 3) world frame, m
+    trunk_quat: np.ndarray  # (B, M, 4) w, x, y, z
+    min_trunk_z: np.ndarray  # (B,) lowest trunk centre height over the run, world z, m
+    min_upright: np.ndarray  # (B,) lowest z component of the trunk's z axis (cos of tilt)
+    finite: np.ndarray  # (B,) bool: state stayed finite the whole run
+
+
+def resolve_backend(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise BackendError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+    if backend == "auto":
+        import jax
+
+        return "mjx" if jax.default_backend() == "gpu" else "c"
+    if backend == "warp":
+        try:
+            import warp  # noqa: F401
+        except ImportError as exc:
+            raise BackendError(
+                "backend 'warp' needs the warp-lang package (MJX impl='warp'), which is not installed"
+            ) from exc
+    return backend
+
+
+def build_spec(world_shape: tuple[int, int], cell: float, origin: tuple[float, float],
+               config: SimConfig = SimConfig()) -> mujoco.MjSpec:
+    """Robot + one flat hfield over the world grid (rows = +y, cols = +x, cell centres = hfield
+    vertices), with the contact settings of ``config`` on both the feet and the terrain."""
+    rows, cols = world_shape
+    spec = mujoco.MjSpec.from_file(str(MJCF_PATH))
+    spec.option.timestep = config.dt
+    spec.option.cone = (mujoco.mjtCone.mjCONE_PYRAMIDAL if config.cone == "pyramidal"
+                        else mujoco.mjtCone.mjCONE_ELLIPTIC)
+    spec.option.impratio = config.impratio
+    spec.option.iterations = config.iterations
+    spec.option.ls_iterations = config.ls_iterations
+    flat = Terrain(z=np.zeros((rows, cols), np.float32), cell=cell, origin=origin)
+    hf = to_hfield(flat, z_min=Z_MIN, elevation=Z_ELEVATION, base=HFIELD_BASE)
+    asset = spec.add_hfield()
+    asset.name = "terrain"
+    asset.nrow, asset.ncol = rows, cols
+    asset.size = list(hf.size)
+    asset.userdata = hf.data.ravel().tolist()
+    contact = dict(friction=[config.friction, 0.005, 0.0001], solref=list(config.solref),
+                   solimp=list(config.solimp) + [0.5, 2.0])
+    spec.worldbody.add_geom(
+        name="terrain", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="terrain",
+        pos=list(hf.pos), contype=1, conaffinity=0, condim=3, **contact)
+    for leg in robot.LEGS:
+        foot = spec.geom(f"{leg}_foot")
+        foot.friction, foot.solref, foot.solimp = contact["friction"], contact["solref"], contact["solimp"]
+    return spec
+
+
+@functools.lru_cache(maxsize=8)
+def build_model(world_shape: tuple[int, int], cell: float, origin: tuple[float, float],
+                config: SimConfig = SimConfig()) -> mujoco.MjModel:
+    """Compiled scene (cached; treat as read-only, copy before changing hfield data)."""
+    model = build_spec(tuple(world_shape), float(cell), tuple(origin), config).compile()
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+    return model
+
+
+def hfield_batch(heights: np.ndarray) -> np.ndarray:
+    """World heights ``(B, rows, cols)`` (m) -> normalised hfield data ``(B, rows * cols)``
+    float32 on the fixed vertical map; raises :class:`TerrainError` outside [Z_MIN, Z_MIN + Z_ELEVATION]."""
+    z = np.asarray(heights)
+    if z.ndim != 3:
+        raise TerrainError(f"world heights must be (B, rows, cols), got shape {z.shape}")
+    if not np.all(np.isfinite(z)):
+        raise TerrainError("world heights hold NaN/Inf")
+    lo, hi = float(z.min()), float(z.max())
+    if lo < Z_MIN - 1e-7 or hi > Z_MIN + Z_ELEVATION + 1e-7:
+        raise TerrainError(f"world heights [{lo:.4f}, {hi:.4f}] m fall outside the fixed hfield "
+                           f"range [{Z_MIN}, {Z_MIN + Z_ELEVATION}] m")
+    data = np.clip((z.astype(np.float64) - Z_MIN) / Z_ELEVATION, 0.0, 1.0).astype(np.float32)
+    return data.reshape(z.shape[0], -1)
+
+
+def foot_site_ids(model: mujoco.MjModel) -> np.ndarray:
+    return np.array([model.site(f"foot_{leg}").id for leg in robot.LEGS])
+
+
+def foot_sensor_slices(model: mujoco.MjModel) -> np.ndarray:
+    """Indices into ``sensordata`` of the six framepos foot sensors, (6, 3)."""
+    return np.array([model.sensor_adr[model.sensor(f"foot_{leg}").id] + np.arange(3)
+                     for leg in robot.LEGS])
+
+
+def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0: np.ndarray,
+             ctrl: np.ndarray, marks: tuple[int, ...], backend: str = "auto") -> Recording:
+    """Rolls out ``B`` worlds: hfield data ``(B, nhfield)``, initial ``qpos0 (B, nq)``,
+    ``qvel0 (B, nv)``, joint targets ``ctrl (B, T, nu)``; records at step indices ``marks``."""
+    backend = resolve_backend(backend)
+    ctrl = np.asarray(ctrl, np.float32)
+    n_world, n_steps, _ = ctrl.shape
+    marks = tuple(int(k) for k in marks)
+    if any(k < 0 or k >= n_steps for k in marks):
+        raise ValueError(f"marks {marks} fall outside the {n_steps} steps")
+    if hfield.shape != (n_world, model.nhfielddata):
+        raise ValueError(f"hfield data must be ({n_world}, {model.nhfielddata}), got {hfield.shape}")
+    if backend == "c":
+        return _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks)
+    return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl="jax" if backend == "mjx" else "warp")
+
+
+# --- MuJoCo C --------------------------------------------------------------------------------
+
+def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 256) -> Recording:
+    from mujoco import rollout
+
+    n_world, n_steps, _ = ctrl.shape
+    nthread = os.cpu_count() or 1
+    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    spec_full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+    nq = model.nq
+    feet_idx = foot_sensor_slices(model)
+    marks_arr = np.asarray(marks)
+    parts = []
+    for start in range(0, n_world, chunk):
+        stop = min(start + chunk, n_world)
+        models, states = [], []
+        for w in range(start, stop):
+            m = _copy_model(model)
+            m.hfield_data[:] = hfield[w]
+            models.append(m)
+            d = datas[0]
+            mujoco.mj_resetData(m, d)
+            d.qpos[:], d.qvel[:] = qpos0[w], qvel0[w]
+            state = np.empty(mujoco.mj_stateSize(m, spec_full))
+            mujoco.mj_getState(m, d, state, spec_full)
+            states.append(state)
+        state, sensordata = rollout.rollout(models, datas, np.array(states),
+                                            ctrl[start:stop].astype(np.float64))
+        qpos = state[:, :, 1:1 + nq]  # FULLPHYSICS starts with time, then qpos
+        finite = np.all(np.isfinite(state), axis=(1, 2))
+        trunk_z = qpos[:, :, 2]
+        upright = _upright(qpos[:, :, 3:7])
+        parts.append(Recording(
+            feet=sensordata[:, marks_arr][:, :, feet_idx],
+            trunk_pos=qpos[:, marks_arr, 0:3],
+            trunk_quat=qpos[:, marks_arr, 3:7],
+            min_trunk_z=np.where(finite, np.nanmin(np.nan_to_num(trunk_z, nan=-np.inf), axis=1), np.nan),
+            min_upright=np.where(finite, np.min(np.nan_to_num(upright, nan=-1.0), axis=1), np.nan),
+            finite=finite,
+        ))
+    return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+
+
+def _copy_model(model):
+    import copy
+
+    return copy.copy(model)
+
+
+def _upright(quat):
+    """z component of the body z axis for unit quaternions (w, x, y, z): 1 - 2 (x² + y²)."""
+    return 1.0 - 2.0 * (quat[..., 1] ** 2 + quat[..., 2] ** 2)
+
+
+# --- MJX -------------------------------------------------------------------------------------
+
+def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str) -> Recording:
+    import jax
+
+    n_world, n_steps, _ = ctrl.shape
+    on_cpu = jax.default_backend() == "cpu"
+    chunk = min(n_world, MJX_CPU_CHUNK) if on_cpu else n_world
+    runner = _mjx_runner(model, n_steps, marks, chunk, impl)
+    parts = []
+    for start in range(0, n_world, chunk):
+        idx = np.arange(start, start + chunk).clip(max=n_world - 1)  # pad with the last world
+        out = runner(hfield[idx], np.asarray(qpos0, np.float32)[idx],
+                     np.asarray(qvel0, np.float32)[idx], ctrl[idx])
+        keep = min(chunk, n_world - start)
+        parts.append(Recording(*(np.asarray(f)[:keep] for f in out)))
+    return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+
+
+_RUNNERS: dict = {}
+
+
+def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str):
+    """Jitted batched rollout for one (model, shape) signature, compiled once per process."""
+    key = (id(model), n_steps, marks, batch, impl)
+    if key in _RUNNERS:
+        return _RUNNERS[key][0]
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    hot = _copy_model(model)
+    hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
+    mx = mjx.put_model(hot, impl=impl)
+    in_axes = jax.tree_util.tree_map(lambda _: None, mx).replace(hfield_data=0)
+    sites = jnp.asarray(foot_site_ids(model))
+    marks_arr = jnp.asarray(marks)
+    n_marks = len(marks)
+
+    def one_world(m, qpos0, qvel0, ctrl):
+        d = mjx.make_data(m, impl=impl).replace(qpos=qpos0, qvel=qvel0)
+        rec0 = (jnp.zeros((n_marks, 6, 3)), jnp.zeros((n_marks, 7)))
+        carry0 = (d, rec0, jnp.float32(jnp.inf), jnp.float32(1.0), jnp.bool_(True))
+
+        def step(carry, xs):
+            d, (feet_rec, pose_rec), min_z, min_up, finite = carry
+            k, u = xs
+            d = mjx.step(m, d.replace(ctrl=u))
+            hit = (marks_arr == k)[:, None]
+            feet_rec = jnp.where(hit[:, :, None], d.site_xpos[sites][None], feet_rec)
+            pose_rec = jnp.where(hit, d.qpos[:7][None], pose_rec)
+            finite = finite & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+            min_z = jnp.minimum(min_z, d.qpos[2])
+            min_up = jnp.minimum(min_up, _upright(d.qpos[3:7]))
+            return (d, (feet_rec, pose_rec), min_z, min_up, finite), None
+
+        (d, (feet_rec, pose_rec), min_z, min_up, finite), _ = jax.lax.scan(
+            step, carry0, (jnp.arange(n_steps), ctrl))
+        nan = jnp.float32(jnp.nan)
+        return Recording(feet=feet_rec, trunk_pos=pose_rec[:, :3], trunk_quat=pose_rec[:, 3:7],
+                         min_trunk_z=jnp.where(finite, min_z, nan),
+                         min_upright=jnp.where(finite, min_up, nan), finite=finite)
+
+    batched = jax.vmap(one_world, in_axes=(in_axes, 0, 0, 0))
+
+    @jax.jit
+    def run(hfield_data, qpos0, qvel0, ctrl):
+        # one Model whose hfield_data carries the batch axis; every other leaf is shared
+        return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
+
+    _RUNNERS[key] = (run, model)  # keep the model alive so its id stays unique
+    return run

@@ -1,0 +1,304 @@
+"""Stance trials: slippage of loaded feet on a terrain (paper §4, §4.1; SPEC §4).
+
+Slippage of foot i = |p_end - p_start| / |f_i|: the displacement of the foot between the start and
+the end of its stance phase over the length of the desired foot movement f_i (paper §4). f_i is
+the trunk motion seen from the foot: minus the commanded trunk displacement (trunk frame = world
+orientation here: the trunk keeps yaw 0), so a foot pushing into a wall behind it gets K3 near π.
+
+One trial (all times from :class:`TrialConfig`; commanded trunk height = mean foothold height +
+``height``):
+
+    settle        all six feet on their footholds, trunk at c0 - s/2 d (s = step_length)
+    lift A        tripod A rises ``lift`` m above its own footholds          ┐ tripod B loaded:
+    move B        trunk advances to c0 + s/2 d, A held up, B carries it       │ p_start = end of
+    hold B                                                                   ┘ settle, p_end here
+    lower A       A back onto its original footholds; reload
+    lift B        tripod B rises                                             ┐ tripod A loaded:
+    move A        trunk goes back to c0 - s/2 d                              │ p_start = end of
+    hold A                                                                   ┘ reload, p_end here
+
+Joint targets come from the analytic IK (foot world point minus commanded trunk position) and
+are rate-limited to 4.29 rad/s (``robot.rate_limit``); the same (B, T, 18) target array drives
+every backend. With ``step_length = 0`` the same protocol measures the no-motion creep
+|p_end - p_start| (slippage is then undefined: NaN).
+
+Status per foot: ok, nonfinite (the world's state blew up: all six feet), fell (trunk centre
+more than ``fell_drop`` below its commanded height or tilted beyond ``fell_tilt_deg``: all six
+feet), unreachable (the IK flag of that foot failed at some step).
+
+Primitive worlds (§4.1, 2nd strategy): a fixed flat world grid (``WORLD_SHAPE``, 5 mm cells) with
+six copies of one primitive variant centred under the six nominal footholds; foot i stands at its
+nominal foothold + offset_i.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from foothold import robot, sim
+
+STATUS = {"ok": 0, "nonfinite": 1, "fell": 2, "unreachable": 3}
+WORLD_CELL = 0.005  # m
+WORLD_SHAPE = (85, 85)  # (rows, cols): 0.42 x 0.42 m
+WORLD_ORIGIN = (-0.21, -0.21)  # m, world xy of cell (0, 0); the nominal trunk stands at (0, 0)
+FOOTHOLD_MARGIN = 0.015  # m, footholds must keep this far from the world border
+
+
+class TrialError(ValueError):
+    """A trial batch or configuration is malformed."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrialConfig:
+    dt: float = 0.002  # s
+    step_length: float = 0.04  # m, commanded trunk displacement per loaded phase
+    height: float = robot.STAND_HEIGHT  # m, trunk centre over the mean foothold height
+    lift: float = 0.025  # m, swing-foot clearance above its foothold
+    settle_s: float = 0.3
+    lift_s: float = 0.1
+    move_s: float = 0.4  # 0.04 m in 0.4 s: 0.1 m/s trunk speed
+    hold_s: float = 0.05
+    lower_s: float = 0.1
+    reload_s: float = 0.1
+    fell_drop: float = 0.03  # m
+    fell_tilt_deg: float = 30.0
+    friction: float = sim.SimConfig.friction
+    solref: tuple[float, float] = sim.SimConfig.solref
+    solimp: tuple[float, float, float] = sim.SimConfig.solimp
+    cone: str = sim.SimConfig.cone
+    impratio: float = sim.SimConfig.impratio
+    iterations: int = sim.SimConfig.iterations
+    ls_iterations: int = sim.SimConfig.ls_iterations
+    backend: str = "auto"
+
+    def __post_init__(self):
+        for name in ("settle_s", "lift_s", "move_s", "hold_s", "lower_s", "reload_s"):
+            if not getattr(self, name) >= self.dt:
+                raise TrialError(f"{name} must be at least one time step ({self.dt} s)")
+        if not (0 <= self.step_length <= 0.1):
+            raise TrialError(f"step_length must be in [0, 0.1] m, got {self.step_length}")
+        if not (0 < self.lift <= 0.05):
+            raise TrialError(f"lift must be in (0, 0.05] m, got {self.lift}")
+        if self.backend not in sim.BACKENDS:
+            raise TrialError(f"backend must be one of {sim.BACKENDS}, got {self.backend!r}")
+        self.sim_config()  # validates the physics fields
+
+    def sim_config(self) -> sim.SimConfig:
+        return sim.SimConfig(dt=self.dt, friction=self.friction, solref=tuple(self.solref),
+                             solimp=tuple(self.solimp), cone=self.cone, impratio=self.impratio,
+                             iterations=self.iterations, ls_iterations=self.ls_iterations)
+
+    def phase_steps(self) -> dict[str, int]:
+        """Steps per phase, in order."""
+        durations = dict(settle=self.settle_s, lift_a=self.lift_s, move_b=self.move_s,
+                         hold_b=self.hold_s, lower_a=self.lower_s, reload=self.reload_s,
+                         lift_b=self.lift_s, move_a=self.move_s, hold_a=self.hold_s)
+        return {k: max(1, int(round(v / self.dt))) for k, v in durations.items()}
+
+
+class TrialBatch(NamedTuple):
+    heights: np.ndarray  # (B, rows, cols) float32 world terrain, m, on the WORLD_SHAPE grid
+    footholds: np.ndarray  # (B, 6, 2) world xy of each foot's foothold, m
+    direction: np.ndarray  # (B, 2) unit xy of the trunk motion (tripod B's phase)
+
+
+class TrialResult(NamedTuple):
+    p_start: np.ndarray  # (B, 6, 3) foot centre at the start of its loaded phase, world, m
+    p_end: np.ndarray  # (B, 6, 3) ... at its end
+    f: np.ndarray  # (B, 6, 3) desired foot movement (minus commanded trunk displacement), m
+    slippage: np.ndarray  # (B, 6) |p_end - p_start| / |f| (NaN when |f| = 0)
+    features: np.ndarray  # (B, 6, 4) K1, K2, K3 of the foothold cell (for f's direction), K4 (m)
+    status: np.ndarray  # (B, 6) int8, see STATUS
+    steps_simulated: int  # world-steps: B * T
+
+
+def nominal_world_footholds() -> np.ndarray:
+    """(6, 2) world xy of the nominal footholds of a trunk at the world centre (0, 0)."""
+    return robot.NOMINAL_XY.copy()
+
+
+def world_xy_to_rc(xy: np.ndarray) -> np.ndarray:
+    """Nearest (row, col) cells of world points xy (..., 2)."""
+    xy = np.asarray(xy, np.float64)
+    col = np.rint((xy[..., 0] - WORLD_ORIGIN[0]) / WORLD_CELL)
+    row = np.rint((xy[..., 1] - WORLD_ORIGIN[1]) / WORLD_CELL)
+    return np.stack([row, col], axis=-1).astype(np.int64)
+
+
+def primitive_batch(variants: Sequence[tuple[str, float, float]], offsets, directions) -> TrialBatch:
+    """Worlds with six copies of one primitive variant each, centred under the nominal
+    footholds; foot i stands at its nominal foothold + ``offsets[b, i]`` (m)."""
+    from foothold.terrain import primitive
+
+    offsets = np.asarray(offsets, np.float64)
+    n = len(variants)
+    if offsets.shape != (n, 6, 2):
+        raise TrialError(f"offsets must be ({n}, 6, 2) metres, got {offsets.shape}")
+    heights = np.zeros((n,) + WORLD_SHAPE, np.float32)
+    centres = world_xy_to_rc(nominal_world_footholds())
+    for b, (kind, height, rotation) in enumerate(variants):
+        patch = primitive(kind, height, rotation, cell=WORLD_CELL)
+        half = patch.shape[0] // 2
+        for r, c in centres:
+            heights[b, r - half:r + half + 1, c - half:c + half + 1] = patch
+    return TrialBatch(heights=heights, footholds=nominal_world_footholds()[None] + offsets,
+                      direction=np.asarray(directions, np.float64))
+
+
+def validate_batch(batch: TrialBatch) -> TrialBatch:
+    heights = np.asarray(batch.heights, np.float32)
+    if heights.ndim != 3 or heights.shape[1:] != WORLD_SHAPE:
+        raise TrialError(f"heights must be (B, {WORLD_SHAPE[0]}, {WORLD_SHAPE[1]}), got {heights.shape}")
+    n = heights.shape[0]
+    footholds = np.asarray(batch.footholds, np.float64)
+    direction = np.asarray(batch.direction, np.float64)
+    if footholds.shape != (n, 6, 2) or direction.shape != (n, 2):
+        raise TrialError(f"footholds must be ({n}, 6, 2) and direction ({n}, 2); got "
+                         f"{footholds.shape} and {direction.shape}")
+    if not (np.all(np.isfinite(footholds)) and np.all(np.isfinite(direction))):
+        raise TrialError("footholds or directions hold NaN/Inf")
+    norm = np.linalg.norm(direction, axis=-1)
+    if np.any(np.abs(norm - 1.0) > 1e-3):
+        raise TrialError("directions must be unit xy vectors")
+    lo = np.array(WORLD_ORIGIN) + FOOTHOLD_MARGIN
+    hi = np.array(WORLD_ORIGIN) + (np.array(WORLD_SHAPE[::-1]) - 1) * WORLD_CELL - FOOTHOLD_MARGIN
+    if np.any(footholds < lo) or np.any(footholds > hi):
+        raise TrialError(f"footholds must lie within x, y in [{lo[0]:.3f}, {hi[0]:.3f}] m")
+    sim.hfield_batch(heights)  # raises TerrainError for heights off the fixed hfield range
+    return TrialBatch(heights, footholds, direction / norm[:, None])
+
+
+def contact_height(heights: np.ndarray, xy: np.ndarray, radius: float = robot.FOOT_RADIUS) -> np.ndarray:
+    """Height (m) of the centre of a sphere foot resting on the terrain above ``xy (B, k, 2)``:
+    max over a 1 mm disc of bilinear surface height + sqrt(r² - d²)."""
+    ticks = np.linspace(-radius, radius, 17)
+    dx, dy = np.meshgrid(ticks, ticks)
+    inside = dx**2 + dy**2 <= radius**2
+    dx, dy = dx[inside], dy[inside]
+    lift = np.sqrt(np.maximum(radius**2 - dx**2 - dy**2, 0.0))
+    px = xy[..., 0, None] + dx  # (B, k, S)
+    py = xy[..., 1, None] + dy
+    fc = np.clip((px - WORLD_ORIGIN[0]) / WORLD_CELL, 0, WORLD_SHAPE[1] - 1.000001)
+    fr = np.clip((py - WORLD_ORIGIN[1]) / WORLD_CELL, 0, WORLD_SHAPE[0] - 1.000001)
+    c0, r0 = np.floor(fc).astype(int), np.floor(fr).astype(int)
+    tc, tr = fc - c0, fr - r0
+    b = np.arange(heights.shape[0])[:, None, None]
+    z = ((1 - tr) * (1 - tc) * heights[b, r0, c0] + (1 - tr) * tc * heights[b, r0, c0 + 1]
+         + tr * (1 - tc) * heights[b, r0 + 1, c0] + tr * tc * heights[b, r0 + 1, c0 + 1])
+    return np.max(z + lift, axis=-1)
+
+
+class TrialPlan(NamedTuple):
+    """Host-side open-loop plan of a batch (what every backend is fed)."""
+
+    ctrl: np.ndarray  # (B, T, 18) rate-limited joint targets, rad
+    qpos0: np.ndarray  # (B, 25)
+    reachable: np.ndarray  # (B, 6) IK flag over the whole trial
+    marks: tuple[int, int, int, int]  # steps: start B, end B, start A, end A
+    trunk_z: np.ndarray  # (B,) commanded trunk centre height, world, m
+    f: np.ndarray  # (B, 6, 3) m
+
+
+def _smooth(u):
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
+    """Commanded trunk and foot paths of every world -> IK -> rate-limited joint targets."""
+    import jax
+    import jax.numpy as jnp
+
+    n = batch.heights.shape[0]
+    steps = config.phase_steps()
+    names = list(steps)
+    bounds = np.cumsum([0] + [steps[k] for k in names])
+    start = dict(zip(names, bounds[:-1]))
+    n_steps = int(bounds[-1])
+    t = np.arange(n_steps)
+
+    def ramp(phase):  # 0 before the phase, smooth 0 -> 1 during it, 1 after
+        return _smooth((t + 1 - start[phase]) / steps[phase])
+
+    # trunk progress along d: -1/2 -> +1/2 in move_b, back to -1/2 in move_a
+    progress = -0.5 + ramp("move_b") - ramp("move_a")  # (T,)
+    lift_a = ramp("lift_a") - ramp("lower_a")
+    lift_b = ramp("lift_b")
+    in_a = np.isin(np.arange(6), robot.TRIPODS[0])
+    lift = np.where(in_a[None, :], lift_a[:, None], lift_b[:, None]) * config.lift  # (T, 6)
+
+    foot_z = contact_height(batch.heights, batch.footholds)  # (B, 6) foot centre resting
+    ground_z = foot_z - robot.FOOT_RADIUS
+    trunk_z = ground_z.mean(axis=1) + config.height
+    d = batch.direction  # (B, 2)
+    trunk_xy = progress[None, :, None] * config.step_length * d[:, None, :]  # (B, T, 2)
+    foot_world = np.concatenate([np.broadcast_to(batch.footholds[:, None], (n, n_steps, 6, 2)),
+                                 (foot_z[:, None, :] + lift[None])[..., None]], axis=-1)
+    trunk = np.concatenate([trunk_xy, np.broadcast_to(trunk_z[:, None, None], (n, n_steps, 1))], -1)
+    p_trunk = foot_world - trunk[:, :, None, :]  # (B, T, 6, 3) trunk frame (yaw 0)
+
+    q, ok = jax.jit(robot.leg_ik)(jnp.arange(6), jnp.asarray(p_trunk, jnp.float32))
+    q = q.reshape(n, n_steps, 18)
+    q0 = q[:, 0]
+    ctrl = np.asarray(robot.rate_limit(q, q0, config.dt))
+    qpos0 = np.concatenate([trunk[:, 0], np.tile([1.0, 0, 0, 0], (n, 1)), np.asarray(q0)], axis=1)
+    disp = np.concatenate([config.step_length * d, np.zeros((n, 1))], axis=1)  # B's trunk move
+    f = np.where(in_a[None, :, None], disp[:, None, :], -disp[:, None, :])
+    marks = (start["lift_a"] - 1, start["lower_a"] - 1, start["lift_b"] - 1, n_steps - 1)
+    return TrialPlan(ctrl=ctrl, qpos0=qpos0, reachable=np.asarray(ok).all(axis=1), marks=marks,
+                     trunk_z=trunk_z, f=f)
+
+
+def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndarray) -> np.ndarray:
+    """(B, 6, 4): K1..K3 of each foothold cell for its movement direction, and K4 = horizontal
+    distance (m) of the foothold from its nominal foothold (the primitive/local-map centre)."""
+    import jax
+
+    from foothold.features import cell_features
+
+    rc = world_xy_to_rc(footholds)
+    # vmapped over worlds (cell_features checks its inputs only outside tracing; rc lies on the
+    # grid by validate_batch and f_dir is a unit vector)
+    k123 = np.asarray(jax.vmap(cell_features, in_axes=(0, None, 0, 0))(
+        np.asarray(heights, np.float32), WORLD_CELL, rc.astype(np.int32), np.asarray(f_dir, np.float32)))
+    k4 = np.linalg.norm(footholds - nominal_world_footholds()[None], axis=-1)
+    return np.concatenate([k123, k4[..., None]], axis=-1).astype(np.float32)
+
+
+def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
+               initial_qvel: np.ndarray | None = None) -> TrialResult:
+    """Runs one stance trial per world of ``batch`` on ``config.backend``."""
+    batch = validate_batch(batch)
+    n = batch.heights.shape[0]
+    model = sim.build_model(WORLD_SHAPE, WORLD_CELL, WORLD_ORIGIN, config.sim_config())
+    qvel0 = np.zeros((n, model.nv)) if initial_qvel is None else np.asarray(initial_qvel, np.float64)
+    if qvel0.shape != (n, model.nv):
+        raise TrialError(f"initial_qvel must be ({n}, {model.nv}), got {qvel0.shape}")
+    backend = sim.resolve_backend(config.backend)
+    plan = plan_trials(batch, config)
+    rec = sim.simulate(model, sim.hfield_batch(batch.heights), plan.qpos0, qvel0, plan.ctrl,
+                       plan.marks, backend=backend)
+    in_a = np.isin(np.arange(6), robot.TRIPODS[0])[None, :, None]
+    p_start = np.where(in_a, rec.feet[:, 2], rec.feet[:, 0]).astype(np.float64)
+    p_end = np.where(in_a, rec.feet[:, 3], rec.feet[:, 1]).astype(np.float64)
+    f_norm = np.linalg.norm(plan.f, axis=-1)
+    disp = np.linalg.norm(p_end - p_start, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slippage = np.where(f_norm > 0, disp / f_norm, np.nan)
+
+    finite = rec.finite & np.all(np.isfinite(rec.feet), axis=(1, 2, 3))
+    dropped = rec.min_trunk_z < plan.trunk_z - config.fell_drop
+    tipped = rec.min_upright < np.cos(np.radians(config.fell_tilt_deg))
+    status = np.full((n, 6), STATUS["ok"], np.int8)
+    status[~plan.reachable] = STATUS["unreachable"]
+    status[(dropped | tipped) & finite] = STATUS["fell"]
+    status[~finite] = STATUS["nonfinite"]
+
+    unit = np.concatenate([batch.direction, np.zeros((n, 1))], axis=1)
+    f_dir = np.where(in_a, unit[:, None, :], -unit[:, None, :])  # f's direction even when s = 0
+    features = foothold_features(batch.heights, batch.footholds, f_dir)
+    return TrialResult(p_start=p_start, p_end=p_end, f=plan.f, slippage=slippage.astype(np.float32),
+                       features=features, status=status, steps_simulated=int(n * plan.ctrl.shape[1]))
