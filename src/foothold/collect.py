@@ -29,7 +29,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from foothold import dataset, runs, terrain, trials
+from foothold import dataset, runs, sim, terrain, trials
 
 N_FEET = dataset.N_FEET
 
@@ -186,11 +186,7 @@ def resolve_backend(config: SweepConfig, backend: str = "auto") -> SweepConfig:
     """``backend`` ("auto", "c", "mjx", ...) overrides the config's unless "auto"; "auto" itself
     resolves to MJX-JAX on a GPU and MuJoCo C otherwise, so the recorded config (and its hash)
     names the engine that made the data."""
-    name = config.trial.backend if backend == "auto" else backend
-    if name == "auto":
-        import jax
-
-        name = "mjx" if jax.default_backend() == "gpu" else "c"
+    name = sim.resolve_backend(config.trial.backend if backend == "auto" else backend)
     return dataclasses.replace(config, trial=dataclasses.replace(config.trial, backend=name))
 
 

@@ -1,0 +1,214 @@
+"""Primitive sweep (foothold.collect): presets, plan, sharding, resume, faults, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from foothold import cli, collect, dataset, runs, sim, terrain, trials
+
+# A sweep small enough for MuJoCo C in seconds: 3 variants x 1 direction x 3 repeats = 9 trials
+# in shards of 4 -> 3 shards, the last one padded with 3 copies.
+TINY = collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
+                           trial=dataclasses.replace(trials.TrialConfig(), backend="c"))
+
+
+def shard_bytes(run_dir):
+    return {p.name: p.read_bytes() for p in sorted(run_dir.glob("shard_*.npz"))}
+
+
+@pytest.fixture(scope="module")
+def clean_tiny(tmp_path_factory):
+    """One uninterrupted tiny sweep, shared by the comparisons below."""
+    out = tmp_path_factory.mktemp("clean") / "sweep"
+    collect.collect_primitives(TINY, out, progress=False, figures=False)
+    return out
+
+
+# --- presets and plan ---------------------------------------------------------------------
+
+def test_presets_match_the_cli_and_their_sizes():
+    assert tuple(collect.PRESETS) == cli.COLLECT_PRESETS
+    paper, quick, gpu = (collect.PRESETS[k] for k in ("paper", "quick", "gpu"))
+    assert paper.n_variants is None and paper.n_trials >= 5000 and paper.n_trials * 6 >= 30000
+    assert quick.n_trials <= 64 and quick.n_trials % quick.shard_trials == 0
+    assert gpu.n_trials > paper.n_trials and gpu.shard_trials >= 4096
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        paper.seed = 1  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        collect.SweepConfig(0)  # type: ignore[misc]  # keyword-only
+    with pytest.raises(collect.SweepConfigError, match="unknown preset"):
+        collect.preset("huge")
+
+
+@pytest.mark.parametrize("bad", [
+    {"repeats": 0}, {"shard_trials": 0}, {"directions_deg": ()}, {"directions_deg": (float("nan"),)},
+    {"offset_extent": 0.0}, {"offset_extent": 0.2}, {"n_variants": 0}, {"n_variants": 281},
+])
+def test_bad_config_raises_named_error(bad):
+    with pytest.raises(collect.SweepConfigError):
+        collect.SweepConfig(**bad)
+
+
+def test_plan_covers_every_variant_direction_and_the_primitive():
+    config = collect.PRESETS["paper"]
+    plan = collect.plan_sweep(config)
+    grid = terrain.primitive_grid()
+    assert plan.offset.shape == (config.n_trials, 6, 2)
+    counts = np.bincount(plan.variant, minlength=len(grid))
+    assert (counts == len(config.directions_deg) * config.repeats).all()
+    for v in (0, 137, 279):  # the plan's labels agree with primitive_grid
+        row = int(np.flatnonzero(plan.variant == v)[0])
+        kind, height, rotation = grid[v]
+        assert terrain.PRIMITIVES[plan.kind[row]] == kind
+        assert plan.height[row] == np.float32(height) and plan.rotation[row] == rotation
+    np.testing.assert_allclose(np.linalg.norm(plan.direction, axis=-1), 1.0, rtol=1e-6)
+    assert np.abs(plan.offset).max() <= config.offset_extent
+    # Latin hypercube per variant: each of the n strata along x and y is hit exactly once.
+    feet = plan.offset[plan.variant == 5].reshape(-1, 2)
+    n = feet.shape[0]
+    for axis in range(2):
+        strata = np.floor((feet[:, axis] / config.offset_extent + 1.0) / 2.0 * n).astype(int)
+        assert sorted(strata) == list(range(n))
+
+
+def test_plan_is_seeded():
+    a = collect.plan_sweep(collect.PRESETS["quick"])
+    b = collect.plan_sweep(collect.PRESETS["quick"])
+    c = collect.plan_sweep(dataclasses.replace(collect.PRESETS["quick"], seed=1))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.offset, c.offset)
+
+
+def test_shard_rows_pad_with_the_last_real_trial():
+    rows, valid = collect.shard_rows(9, 4, 2)
+    np.testing.assert_array_equal(rows, [8, 8, 8, 8])
+    np.testing.assert_array_equal(valid, [True, False, False, False])
+    rows, valid = collect.shard_rows(9, 4, 0)
+    np.testing.assert_array_equal(rows, [0, 1, 2, 3])
+    assert valid.all()
+    with pytest.raises(collect.SweepConfigError):
+        collect.shard_rows(9, 4, 3)
+
+
+# --- real sweeps on MuJoCo C --------------------------------------------------------------
+
+def test_clean_sweep_writes_a_complete_dataset(clean_tiny):
+    manifest = dataset.read_manifest(clean_tiny)
+    assert manifest["complete"] and manifest["n_shards"] == 3 and len(manifest["shards"]) == 3
+    assert manifest["backend"] == "c" and manifest["seed"] == TINY.seed
+    assert manifest["config_hash"] == runs.config_hash(TINY)
+    assert manifest["counts"]["trials"] == 9 and manifest["counts"]["padding_trials"] == 3
+    assert sum(manifest["counts"]["status"].values()) == 9 * 6
+    assert manifest["schema"]["slippage"]["unit"] == "1" and manifest["schema"]["p_end"]["unit"] == "m"
+    samples = dataset.load_samples(clean_tiny)
+    assert samples["slippage"].shape == (9 * 6,)
+    np.testing.assert_array_equal(samples["trial"], np.repeat(np.arange(9), 6))
+    plan = collect.plan_sweep(TINY)
+    np.testing.assert_array_equal(samples["kind"], np.repeat(plan.kind, 6))
+    np.testing.assert_array_equal(samples["offset"], plan.offset.reshape(-1, 2))
+    ok = samples["status"] == trials.STATUS["ok"]
+    assert ok.any() and np.isfinite(samples["slippage"][ok]).all()
+
+
+def test_same_seed_and_config_give_identical_shards(clean_tiny, tmp_path):
+    again = collect.collect_primitives(TINY, tmp_path / "again", progress=False, figures=False)
+    assert shard_bytes(again) == shard_bytes(clean_tiny)
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_interrupted_sweep_resumes_to_the_same_bytes(clean_tiny, tmp_path):
+    out = tmp_path / "resumed"
+    calls = []
+
+    def dies_on_second_batch(batch, config):
+        calls.append(1)
+        if len(calls) == 2:
+            raise Interrupt("killed mid-sweep")
+        return trials.run_trials(batch, config)
+
+    with pytest.raises(Interrupt):
+        collect.collect_primitives(TINY, out, progress=False, figures=False, run_batch=dies_on_second_batch)
+    assert len(shard_bytes(out)) == 1 and not dataset.read_manifest(out)["complete"]
+    with pytest.raises(runs.RunError, match="--resume"):
+        collect.collect_primitives(TINY, out, progress=False, figures=False)
+    # Stop after one more shard, then finish: three calls in all, same bytes as one clean run.
+    collect.collect_primitives(TINY, out, resume=True, max_shards=1, progress=False, figures=False)
+    assert len(shard_bytes(out)) == 2
+    with pytest.raises(dataset.DatasetError, match="unfinished"):
+        dataset.load_samples(out)
+    collect.collect_primitives(TINY, out, resume=True, progress=False, figures=False)
+    assert shard_bytes(out) == shard_bytes(clean_tiny)
+    assert dataset.read_manifest(out)["complete"]
+
+
+def test_resume_recomputes_a_corrupt_shard(clean_tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(clean_tiny, out)
+    (out / dataset.shard_name(1)).write_bytes(b"garbage")
+    collect.collect_primitives(TINY, out, resume=True, progress=False, figures=False)
+    assert shard_bytes(out) == shard_bytes(clean_tiny)
+
+
+def test_changed_config_refuses_to_resume(clean_tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(clean_tiny, out)
+    before = shard_bytes(out)
+    with pytest.raises(runs.RunError):
+        collect.collect_primitives(dataclasses.replace(TINY, seed=7), out, resume=True, progress=False)
+    with pytest.raises(runs.RunError):
+        collect.collect_primitives(TINY, out, resume=True, backend="mjx", progress=False)
+    assert shard_bytes(out) == before
+
+
+def test_injected_nan_is_flagged_counted_and_isolated(clean_tiny, tmp_path):
+    """A NaN initial velocity in one world of shard 0 marks that trial non-finite; the other
+    trials of the batch keep exactly the values of the clean run."""
+    bad_world = 2
+
+    def nan_in_one_world(batch, config):
+        nv = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN,
+                             config.sim_config()).nv
+        qvel = np.zeros((batch.heights.shape[0], nv))
+        if int(batch_marker[0]) == 0:
+            qvel[bad_world, :] = np.nan
+        batch_marker[0] += 1
+        return trials.run_trials(batch, config, initial_qvel=qvel)
+
+    batch_marker = [0]
+    out = collect.collect_primitives(TINY, tmp_path / "nan", progress=False, figures=False,
+                                     run_batch=nan_in_one_world)
+    manifest = dataset.read_manifest(out)
+    assert manifest["counts"]["status"].get(str(trials.STATUS["nonfinite"]), 0) == 6
+    assert manifest["shards"][0]["status_counts"][str(trials.STATUS["nonfinite"])] == 6
+    samples = dataset.load_samples(out)
+    clean = dataset.load_samples(clean_tiny)
+    flagged = samples["trial"] == bad_world
+    assert (samples["status"][flagged] == trials.STATUS["nonfinite"]).all()
+    assert samples["slippage"].size == clean["slippage"].size  # nothing dropped
+    for name in ("slippage", "p_start", "p_end", "k1", "k3", "status"):
+        np.testing.assert_array_equal(samples[name][~flagged], clean[name][~flagged])
+
+
+def test_cli_quick_sweep_with_pictures(tmp_path):
+    out = tmp_path / "quick"
+    assert cli.main(["collect", "primitives", "--preset", "quick", "--out", str(out),
+                     "--backend", "c", "--no-progress"]) == 0
+    manifest = json.loads((out / dataset.MANIFEST_NAME).read_text())
+    assert manifest["complete"] and manifest["counts"]["trials"] == collect.PRESETS["quick"].n_trials
+    for name in ("slippage_k1_k2.png", "slippage_by_primitive.png", "config.json", "meta.json"):
+        assert (out / name).stat().st_size > 0
+    # A rerun into the same folder without --resume is a clear error, not a traceback.
+    assert cli.main(["collect", "primitives", "--preset", "quick", "--out", str(out),
+                     "--backend", "c", "--no-progress"]) == 2
