@@ -17,6 +17,126 @@ import numpy as np  # noqa: E402
 
 from foothold import runs  # noqa: E402
 
+# --- terrain: height maps, K1-K3 maps, primitive gallery -----------------------------------
+
+
+def _terrain_extent_cm(terrain) -> tuple[float, float, float, float]:
+    """imshow extent (cm) with cell centres at the pixel centres; origin="lower" puts row 0
+    (smallest y) at the bottom, as seen from above with +y up."""
+    x0, x1, y0, y1 = terrain.extent
+    half = terrain.cell / 2
+    return tuple(100 * v for v in (x0 - half, x1 + half, y0 - half, y1 + half))
+
+
+def terrain_map(terrain, path: str | os.PathLike, *, title: str | None = None) -> None:
+    """Height map (cm) of a terrain, seen from above (+x right, +y up), with hill shading."""
+    from matplotlib.colors import LightSource
+
+    z_cm = np.asarray(terrain.z, dtype=np.float64) * 100
+    fig, ax = plt.subplots(figsize=(7.5, 6.2))
+    shade = LightSource(azdeg=315, altdeg=35).shade(
+        z_cm, cmap=plt.cm.terrain, vert_exag=100 * terrain.cell / max(np.ptp(z_cm), 1e-9) * 40,
+        blend_mode="soft", vmin=z_cm.min(), vmax=z_cm.max())
+    ax.imshow(shade, origin="lower", extent=_terrain_extent_cm(terrain), interpolation="nearest")
+    mappable = plt.cm.ScalarMappable(cmap=plt.cm.terrain,
+                                     norm=plt.Normalize(z_cm.min(), z_cm.max()))
+    fig.colorbar(mappable, ax=ax, label="height z [cm]")
+    ax.set_xlabel("x [cm]")
+    ax.set_ylabel("y [cm]")
+    rows, cols = terrain.shape
+    ax.set_title(title or f"terrain {rows} x {cols} cells of {terrain.cell * 1e3:g} mm, "
+                          f"z in [{z_cm.min():.2f}, {z_cm.max():.2f}] cm")
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=130)
+    plt.close(fig)
+
+
+def feature_map_figure(terrain, maps: Mapping[str, np.ndarray], f, path: str | os.PathLike) -> None:
+    """K1, K2 (mm) and K3 (deg) maps side by side; K1 on a diverging scale centred on 0."""
+    extent = _terrain_extent_cm(terrain)
+    k1 = np.asarray(maps["k1"]) * 1e3
+    k2 = np.asarray(maps["k2"]) * 1e3
+    k3 = np.rad2deg(np.asarray(maps["k3"]))
+    fig, axes = plt.subplots(1, 3, figsize=(18, 5.6))
+    lim = max(float(np.percentile(np.abs(k1), 99.5)), 1e-6)
+    panels = [
+        (k1, "K1 = sum (z_ij - z_nb) [mm] (+ top edges, - holes)", "RdBu_r", -lim, lim),
+        (k2, "K2 = sum |z_ij - z_nb| [mm]", "magma", 0.0, max(float(np.percentile(k2, 99.5)), 1e-6)),
+        (k3, "K3 = angle(f, n) [deg] (90 flat; > 90 surface faces f)", "coolwarm",
+         float(min(k3.min(), 90 - 1e-3)), float(max(k3.max(), 90 + 1e-3))),
+    ]
+    for ax, (data, name, cmap, lo, hi) in zip(axes, panels):
+        image = ax.imshow(data, origin="lower", extent=extent, cmap=cmap, vmin=lo, vmax=hi,
+                          interpolation="nearest")
+        fig.colorbar(image, ax=ax, shrink=0.85)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("x [cm]")
+        ax.set_ylabel("y [cm]")
+    fx, fy, fz = (float(v) for v in f)
+    fig.suptitle(f"Feature maps (paper eqs. 1-4), foot movement f = ({fx:.3g}, {fy:.3g}, {fz:.3g}); "
+                 "K1/K2 colours clipped at p99.5")
+    if np.hypot(fx, fy) > 0:  # draw f's horizontal direction on the K3 panel
+        x0, x1, y0, y1 = extent
+        length = 0.12 * min(x1 - x0, y1 - y0)
+        scale = length / np.hypot(fx, fy)
+        axes[2].annotate("", xy=(x0 + 0.15 * (x1 - x0) + fx * scale, y0 + 0.15 * (y1 - y0) + fy * scale),
+                         xytext=(x0 + 0.15 * (x1 - x0), y0 + 0.15 * (y1 - y0)),
+                         arrowprops=dict(arrowstyle="->", color="black", lw=2))
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def terrain_report(terrain, out_dir: str | os.PathLike, f=(1.0, 0.0, 0.0)) -> list[str]:
+    """Writes ``terrain.png`` and ``features.png`` (K1-K3 for movement vector f, world frame)
+    into ``out_dir`` and the maps themselves as ``features.npz``; returns the paths written."""
+    import io
+    from pathlib import Path
+
+    from foothold.features import feature_maps  # lazy: keeps jitted code out of import time
+
+    out = Path(out_dir)
+    maps = {k: np.asarray(v) for k, v in feature_maps(terrain.z, terrain.cell, f)._asdict().items()}
+    terrain_map(terrain, out / "terrain.png")
+    feature_map_figure(terrain, maps, f, out / "features.png")
+    buf = io.BytesIO()
+    np.savez_compressed(buf, f=np.asarray(f, np.float32), cell=terrain.cell,
+                        origin=np.asarray(terrain.origin), **maps)
+    runs.atomic_write_bytes(out / "features.npz", buf.getvalue())
+    return [str(out / name) for name in ("terrain.png", "features.png", "features.npz")]
+
+
+def primitive_gallery(path: str | os.PathLike, *, height: float = 0.03, rotation_deg: int = 0,
+                      cell: float = 0.005) -> None:
+    """The seven ground primitives (paper Fig. 5) as 3-D surfaces, one variant each."""
+    from foothold.terrain import PRIMITIVES, primitive
+
+    fig = plt.figure(figsize=(17, 5.0))
+    for i, kind in enumerate(PRIMITIVES):
+        z = primitive(kind, height, rotation_deg, cell=cell) * 100  # cm
+        n = z.shape[0]
+        coords = (np.arange(n) - n // 2) * cell * 100
+        x, y = np.meshgrid(coords, coords)
+        ax = fig.add_subplot(2, 7, i + 1, projection="3d")
+        ax.plot_surface(x, y, z, cmap="terrain", vmin=-4, vmax=4, linewidth=0.2, edgecolor="k",
+                        rstride=1, cstride=1)
+        ax.set_zlim(-4.5, 4.5)
+        ax.set_title(kind)
+        ax.view_init(elev=28, azim=-60)
+        ax.tick_params(labelsize=6)
+        ax2 = fig.add_subplot(2, 7, 8 + i)
+        ax2.imshow(z, origin="lower", cmap="terrain", vmin=-4, vmax=4,
+                   extent=(coords[0] - 0.25, coords[-1] + 0.25, coords[0] - 0.25, coords[-1] + 0.25))
+        ax2.plot(0, 0, "k+", ms=10)  # the foothold: the centre cell
+        ax2.set_xlabel("x [cm]", fontsize=7)
+        ax2.tick_params(labelsize=6)
+    fig.suptitle(f"Ground primitives at {height * 100:g} cm, rotation {rotation_deg} deg "
+                 f"(patch {n} x {n} cells of {cell * 1e3:g} mm; + = foothold)")
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
 # --- collect: primitive sweep pictures ------------------------------------------------------
 
 

@@ -15,6 +15,10 @@ convert between the two exactly (to float32 rounding).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
+import json
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -61,11 +65,13 @@ def validate_cell(cell: float) -> float:
 @dataclasses.dataclass(frozen=True, eq=False)
 class Terrain:
     """A metric height grid. ``z[row, col]`` in metres; row = +y, col = +x; origin = centre of
-    cell (0, 0) in the world frame (metres)."""
+    cell (0, 0) in the world frame (metres). ``params``: how it was made (generator and its
+    parameters), kept in the file's JSON sidecar."""
 
     z: np.ndarray
     cell: float = DEFAULT_CELL
     origin: tuple[float, float] = (0.0, 0.0)
+    params: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         object.__setattr__(self, "z", validate_heights(self.z))
@@ -255,3 +261,210 @@ def primitive(kind: str, height: float, rotation_deg: float, cell: float = DEFAU
 def primitive_grid() -> list[tuple[str, float, int]]:
     """The 7 x 5 x 8 = 280 (kind, height m, rotation deg) variants of the primitive sweep."""
     return [(k, h, a) for k in PRIMITIVES for h in PRIMITIVE_HEIGHTS for a in PRIMITIVE_ROTATIONS]
+
+
+# --- file I/O: .npy heights + JSON sidecar ---------------------------------------------------
+
+TERRAIN_FORMAT = "foothold-terrain/1"
+
+
+def _sidecar_path(path: str | Path) -> tuple[Path, Path]:
+    path = Path(path)
+    if path.suffix not in (".npy", ".json"):
+        raise TerrainError(f"terrain files are PATH.npy (+ PATH.json sidecar), got {path}")
+    return path.with_suffix(".npy"), path.with_suffix(".json")
+
+
+def _digest(z: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(z, dtype=np.float32).tobytes()).hexdigest()
+
+
+def save_terrain(path: str | Path, terrain: Terrain) -> Path:
+    """Writes ``PATH.npy`` (float32 heights, m) and its ``PATH.json`` sidecar (cell, origin,
+    shape, units, generator parameters, sha256 of the heights), each atomically. Returns the .npy
+    path. An interrupted save leaves a pair whose checksum no longer matches: load refuses it."""
+    from foothold.runs import atomic_write_bytes, atomic_write_json
+
+    npy, sidecar = _sidecar_path(path)
+    buf = io.BytesIO()
+    np.save(buf, terrain.z, allow_pickle=False)
+    meta = {
+        "format": TERRAIN_FORMAT, "units": "m", "dtype": "float32",
+        "cell": terrain.cell, "origin": list(terrain.origin), "shape": list(terrain.shape),
+        "layout": "z[row, col], row = +y, col = +x, origin = world (x, y) of cell (0, 0) centre",
+        "z_min": float(terrain.z.min()), "z_max": float(terrain.z.max()),
+        "sha256": _digest(terrain.z), "params": terrain.params,
+    }
+    atomic_write_bytes(npy, buf.getvalue())
+    atomic_write_json(sidecar, meta)
+    return npy
+
+
+def load_terrain(path: str | Path) -> Terrain:
+    """Reads a terrain written by :func:`save_terrain` (``PATH.npy`` or ``PATH.json``)."""
+    npy, sidecar = _sidecar_path(path)
+    if not npy.is_file():
+        raise TerrainError(f"terrain heights {npy} not found")
+    if not sidecar.is_file():
+        raise TerrainError(f"terrain sidecar {sidecar} not found (cell size and origin live there)")
+    try:
+        meta = json.loads(sidecar.read_text())
+        z = np.load(npy, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise TerrainError(f"cannot read terrain {npy}: {exc}") from exc
+    if not isinstance(meta, dict) or meta.get("format") != TERRAIN_FORMAT or meta.get("units") != "m":
+        raise TerrainError(f"{sidecar} is not a {TERRAIN_FORMAT} sidecar in metres")
+    if list(z.shape) != list(meta.get("shape", [])):
+        raise TerrainError(f"{npy} holds a {list(z.shape)} grid but {sidecar} says {meta.get('shape')}")
+    z = validate_heights(z, name=str(npy))
+    if meta.get("sha256") != _digest(z):
+        raise TerrainError(f"{npy} does not match its sidecar {sidecar} (checksum differs)")
+    return Terrain(z=z, cell=meta.get("cell"), origin=tuple(meta.get("origin", ())),
+                   params=meta.get("params") or {})
+
+
+def load_png(path: str | Path, vertical_scale: float, cell: float = DEFAULT_CELL,
+             origin: tuple[float, float] = (0.0, 0.0), z_offset: float = 0.0) -> Terrain:
+    """Imports a greyscale PNG height map: ``z = z_offset + vertical_scale * grey / grey_max``
+    (m; grey_max 255 for 8-bit, 65535 for 16-bit images). The image is read as seen from above
+    with north up: its top row becomes the last grid row (+y)."""
+    from PIL import Image
+
+    try:
+        scale = float(vertical_scale)
+        offset = float(z_offset)
+    except (TypeError, ValueError) as exc:
+        raise TerrainError(f"vertical_scale and z_offset must be numbers (m), got {exc}") from exc
+    if not np.isfinite(scale) or scale <= 0 or not np.isfinite(offset):
+        raise TerrainError(f"vertical_scale must be positive (m per full grey range), got {vertical_scale}")
+    try:
+        with Image.open(path) as image:
+            mode = image.mode
+            grey = np.asarray(image)
+    except OSError as exc:
+        raise TerrainError(f"cannot read PNG {path}: {exc}") from exc
+    if grey.ndim == 3:  # RGB(A): accept only true grey pixels
+        if grey.shape[2] in (2, 4):
+            grey = grey[..., :-1]
+        if not np.all(grey == grey[..., :1]):
+            raise TerrainError(f"{path} is a colour image ({mode}); height maps must be grey")
+        grey = grey[..., 0]
+    if mode == "1":
+        grey_max = 1.0
+    elif mode in ("L", "LA", "RGB", "RGBA"):
+        grey_max = 255.0
+    elif mode.startswith("I"):
+        grey_max = 65535.0
+    else:  # palette, float, CMYK...: no unambiguous grey level
+        raise TerrainError(f"{path}: PNG mode {mode} is not a greyscale height map")
+    z = offset + scale * grey.astype(np.float64)[::-1] / grey_max
+    return Terrain(z=z.astype(np.float32), cell=cell, origin=origin,
+                   params={"generator": "png", "source": str(path), "vertical_scale": scale,
+                           "z_offset": offset, "grey_max": grey_max})
+
+
+# --- rough-terrain mock-up (paper §5) --------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RoughTerrainConfig:
+    """Parameters of the rough-terrain mock-up: counts per m^2, sizes and heights in metres.
+
+    The paper's mock-up holds scattered flagstones, extensive hills with mild slopes, small and
+    pointed hills, depressions and stones, with extremes +8.7 cm and -0.35 cm. The features are
+    composed over flat ground at z = 0, then the positive and negative parts are scaled
+    separately so that the extremes are exactly ``z_max`` and ``z_min`` (flat ground stays 0).
+    """
+
+    z_max: float = 0.087
+    z_min: float = -0.0035
+    mild_hills_per_m2: float = 4.0
+    mild_hill_sigma: tuple[float, float] = (0.12, 0.25)  # Gaussian, m
+    mild_hill_height: tuple[float, float] = (0.005, 0.02)
+    pointed_hills_per_m2: float = 10.0
+    pointed_hill_radius: tuple[float, float] = (0.015, 0.04)  # cone base radius
+    pointed_hill_height: tuple[float, float] = (0.01, 0.03)
+    flagstones_per_m2: float = 12.0
+    flagstone_half_side: tuple[float, float] = (0.03, 0.09)  # rotated rectangles, flat tops
+    flagstone_thickness: tuple[float, float] = (0.008, 0.02)
+    stones_per_m2: float = 25.0
+    stone_radius: tuple[float, float] = (0.01, 0.03)  # ellipsoidal caps
+    stone_height: tuple[float, float] = (0.008, 0.03)
+    depressions_per_m2: float = 10.0
+    depression_radius: tuple[float, float] = (0.03, 0.1)  # cosine bowls
+    depression_depth: tuple[float, float] = (0.004, 0.015)
+
+
+def _count(rng: np.random.Generator, per_m2: float, area: float) -> int:
+    return int(rng.poisson(per_m2 * area))
+
+
+def rough_terrain(seed: int = 0, size: tuple[float, float] = (1.6, 1.6), *,
+                  cell: float = DEFAULT_CELL, config: RoughTerrainConfig = RoughTerrainConfig()
+                  ) -> Terrain:
+    """A seeded rough-terrain mock-up (paper §5) of ``size`` = (x, y) metres centred on the world
+    origin. 1.6 m x 1.6 m holds a 1 m x 1 m square walk around its centre with the robot's
+    footprint (33 x 30 cm) inside the map."""
+    cell = validate_cell(cell)
+    try:
+        sx, sy = (float(v) for v in size)
+    except (TypeError, ValueError) as exc:
+        raise TerrainError(f"size must be (x, y) in metres, got {size!r}") from exc
+    if not (sx >= 2 * cell and sy >= 2 * cell) or not np.isfinite(sx + sy):
+        raise TerrainError(f"rough terrain of {size} m is smaller than 3 x 3 cells of {cell} m")
+    if not (config.z_max > 0 > config.z_min):
+        raise TerrainError(f"need z_max > 0 > z_min, got {config.z_max}, {config.z_min}")
+    rng = np.random.default_rng(seed)
+    cols, rows = int(round(sx / cell)) + 1, int(round(sy / cell)) + 1
+    x = (np.arange(cols) - (cols - 1) / 2) * cell  # m, world frame, centred on the origin
+    y = (np.arange(rows) - (rows - 1) / 2) * cell
+    xx, yy = np.meshgrid(x, y)
+    area = sx * sy
+    z = np.zeros((rows, cols))
+
+    def centre():
+        return rng.uniform(x[0], x[-1]), rng.uniform(y[0], y[-1])
+
+    def ground_at(cx, cy):
+        return z[int(round((cy - y[0]) / cell)), int(round((cx - x[0]) / cell))]
+
+    for _ in range(_count(rng, config.mild_hills_per_m2, area)):  # extensive, mild slopes
+        (cx, cy), sigma = centre(), rng.uniform(*config.mild_hill_sigma)
+        z += rng.uniform(*config.mild_hill_height) * np.exp(
+            -((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * sigma**2))
+    for _ in range(_count(rng, config.pointed_hills_per_m2, area)):  # small, pointed cones
+        (cx, cy), radius = centre(), rng.uniform(*config.pointed_hill_radius)
+        rho = np.hypot(xx - cx, yy - cy)
+        z += rng.uniform(*config.pointed_hill_height) * np.maximum(0.0, 1.0 - rho / radius)
+    for _ in range(_count(rng, config.flagstones_per_m2, area)):  # flat slabs lying on the ground
+        cx, cy = centre()
+        half_u, half_v = rng.uniform(*config.flagstone_half_side, size=2)
+        angle = rng.uniform(0, np.pi)
+        u = (xx - cx) * np.cos(angle) + (yy - cy) * np.sin(angle)
+        v = -(xx - cx) * np.sin(angle) + (yy - cy) * np.cos(angle)
+        top = ground_at(cx, cy) + rng.uniform(*config.flagstone_thickness)
+        z = np.where((np.abs(u) <= half_u) & (np.abs(v) <= half_v), np.maximum(z, top), z)
+    for _ in range(_count(rng, config.stones_per_m2, area)):  # rounded stones (ellipsoid caps)
+        cx, cy = centre()
+        a, b = rng.uniform(*config.stone_radius, size=2)
+        angle = rng.uniform(0, np.pi)
+        u = (xx - cx) * np.cos(angle) + (yy - cy) * np.sin(angle)
+        v = -(xx - cx) * np.sin(angle) + (yy - cy) * np.cos(angle)
+        q = (u / a) ** 2 + (v / b) ** 2
+        cap = ground_at(cx, cy) + rng.uniform(*config.stone_height) * np.sqrt(np.maximum(0.0, 1 - q))
+        z = np.where(q < 1, np.maximum(z, cap), z)
+    for _ in range(_count(rng, config.depressions_per_m2, area)):
+        (cx, cy), radius = centre(), rng.uniform(*config.depression_radius)
+        z -= rng.uniform(*config.depression_depth) * _cosine_bump(np.hypot(xx - cx, yy - cy), radius)
+    if z.min() >= 0:  # no depression reached below the ground: sink the lowest point a little
+        r, c = np.unravel_index(np.argmin(z), z.shape)
+        z -= (z.min() + 1e-3) * _cosine_bump(np.hypot(xx - x[c], yy - y[r]), 0.05)
+    if z.max() <= 0:
+        raise TerrainError("rough terrain has no raised feature; raise the feature counts")
+    up, down = config.z_max / z.max(), config.z_min / z.min()
+    z = np.where(z > 0, z * up, z * down)
+    z[np.unravel_index(np.argmax(z), z.shape)] = config.z_max  # exact extremes despite rounding
+    z[np.unravel_index(np.argmin(z), z.shape)] = config.z_min
+    params = {"generator": "rough_terrain", "seed": int(seed), "size": [sx, sy],
+              "config": dataclasses.asdict(config), "scale_up": float(up), "scale_down": float(down)}
+    return Terrain(z=z.astype(np.float32), cell=cell, origin=(float(x[0]), float(y[0])), params=params)
