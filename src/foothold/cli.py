@@ -22,6 +22,68 @@ def _group(fn: Callable[[argparse._SubParsersAction], None]):
 
 # --- terrain ------------------------------------------------------------------------------
 
+# foothold.terrain.PRIMITIVES, spelled out so --help never imports numpy (test_terrain checks).
+TERRAIN_PRIMITIVES = ("step", "slope", "hole", "peak", "ridge", "groove", "hill")
+
+
+@_group
+def _add_terrain(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("terrain", help="make terrains, draw them and their K1-K3 maps (§3.2)")
+    actions = parser.add_subparsers(dest="action", metavar="ACTION")
+    actions.required = True
+    make = actions.add_parser("make", help="write a terrain as PATH.npy + PATH.json sidecar")
+    make.add_argument("--kind", choices=("rough", "primitive"), default="rough",
+                      help="rough: the paper's §5 mock-up; primitive: one ground primitive patch")
+    make.add_argument("--out", required=True, help="output PATH.npy (sidecar PATH.json beside it)")
+    make.add_argument("--seed", type=int, default=0, help="rough: generator seed")
+    make.add_argument("--size", type=float, nargs=2, default=(1.6, 1.6), metavar=("X", "Y"),
+                      help="rough: extent in metres (default 1.6 1.6)")
+    make.add_argument("--cell", type=float, default=0.005, help="grid cell in metres (0.005)")
+    make.add_argument("--primitive", choices=TERRAIN_PRIMITIVES, default="step")
+    make.add_argument("--height", type=float, default=0.02, help="primitive: height in metres (0-0.04)")
+    make.add_argument("--rotation", type=float, default=0.0,
+                      help="primitive: rotation in degrees, a multiple of 45, counter-clockwise")
+    make.set_defaults(func=_cmd_terrain_make)
+    show = actions.add_parser("show", help="PNGs of a terrain and its K1-K3 feature maps")
+    show.add_argument("--terrain", required=True, help="terrain PATH.npy (with its .json)")
+    show.add_argument("--out", required=True, help="output folder (a run folder)")
+    show.add_argument("--f", type=float, nargs=3, default=(1.0, 0.0, 0.0), metavar=("FX", "FY", "FZ"),
+                      help="foot movement vector for K3, world frame (default 1 0 0)")
+    show.set_defaults(func=_cmd_terrain_show)
+    gallery = actions.add_parser("gallery", help="one PNG of the seven ground primitives")
+    gallery.add_argument("--out", required=True, help="output PATH.png")
+    gallery.add_argument("--height", type=float, default=0.03, help="metres (default 0.03)")
+    gallery.add_argument("--rotation", type=int, default=0, help="degrees, multiple of 45")
+    gallery.set_defaults(func=_cmd_terrain_gallery)
+
+
+def _cmd_terrain_make(args: argparse.Namespace) -> int:
+    from foothold import terrain
+
+    config = terrain.TerrainMakeConfig(kind=args.kind, seed=args.seed, size=tuple(args.size),
+                                       cell=args.cell, primitive=args.primitive,
+                                       height=args.height, rotation=args.rotation)
+    print(terrain.save_terrain(args.out, terrain.make_terrain(config)))
+    return 0
+
+
+def _cmd_terrain_show(args: argparse.Namespace) -> int:
+    from foothold import plots
+
+    config = plots.TerrainShowConfig(terrain=args.terrain, out=args.out, f=tuple(args.f))
+    for path in plots.terrain_show(config):
+        print(path)
+    return 0
+
+
+def _cmd_terrain_gallery(args: argparse.Namespace) -> int:
+    from foothold import plots
+
+    plots.primitive_gallery(args.out, height=args.height, rotation_deg=args.rotation)
+    print(args.out)
+    return 0
+
+
 # --- collect ------------------------------------------------------------------------------
 
 # Preset names of foothold.collect.PRESETS, spelled out so --help never imports the stage

@@ -6,6 +6,7 @@ arrays or dicts of them and writes one image atomically via ``foothold.runs.atom
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import Mapping, Sequence
 
@@ -106,6 +107,24 @@ def terrain_report(terrain, out_dir: str | os.PathLike, f=(1.0, 0.0, 0.0)) -> li
     return [str(out / name) for name in ("terrain.png", "features.png", "features.npz")]
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TerrainShowConfig:
+    """``foothold terrain show``: pictures of one terrain file and its K1-K3 maps."""
+
+    terrain: str
+    out: str
+    f: tuple[float, float, float] = (1.0, 0.0, 0.0)  # foot movement vector, world frame
+
+
+def terrain_show(config: TerrainShowConfig) -> list[str]:
+    """Loads ``config.terrain``, records the run in ``config.out`` and writes its report there."""
+    from foothold.terrain import load_terrain
+
+    terrain = load_terrain(config.terrain)
+    runs.prepare_run(config.out, config, kind="terrain-show")
+    return terrain_report(terrain, config.out, config.f)
+
+
 def primitive_gallery(path: str | os.PathLike, *, height: float = 0.03, rotation_deg: int = 0,
                       cell: float = 0.005) -> None:
     """The seven ground primitives (paper Fig. 5) as 3-D surfaces, one variant each."""
@@ -163,10 +182,11 @@ def slippage_cloud(samples: Mapping[str, np.ndarray], path: str | os.PathLike, *
     k2 = np.asarray(samples["k2"])[index] * 1e3  # mm
     slip = np.asarray(samples["slippage"])[index]
     vmax = float(np.percentile(slip, 99)) if slip.size else 1.0
+    size = 2.0 if slip.size > 5000 else 8.0  # points, so small sweeps stay visible
 
     fig = plt.figure(figsize=(12, 5.2))
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax3.scatter(k1, k2, slip, c=slip, cmap="viridis", vmin=0.0, vmax=vmax, s=2, alpha=0.5,
+    ax3.scatter(k1, k2, slip, c=slip, cmap="viridis", vmin=0.0, vmax=vmax, s=size, alpha=0.6,
                 linewidths=0)
     ax3.set_xlabel("K1 [mm]")
     ax3.set_ylabel("K2 [mm]")
@@ -175,7 +195,7 @@ def slippage_cloud(samples: Mapping[str, np.ndarray], path: str | os.PathLike, *
     ax2 = fig.add_subplot(1, 2, 2)
     order = np.argsort(slip)  # draw high slippage on top
     sc = ax2.scatter(k1[order], k2[order], c=slip[order], cmap="viridis", vmin=0.0, vmax=vmax,
-                     s=3, linewidths=0)
+                     s=size, linewidths=0)
     ax2.set_xlabel("K1 [mm]")
     ax2.set_ylabel("K2 [mm]")
     fig.colorbar(sc, ax=ax2, label="slippage |dp|/|f| (colour clipped at p99)")

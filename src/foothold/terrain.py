@@ -468,3 +468,29 @@ def rough_terrain(seed: int = 0, size: tuple[float, float] = (1.6, 1.6), *,
     params = {"generator": "rough_terrain", "seed": int(seed), "size": [sx, sy],
               "config": dataclasses.asdict(config), "scale_up": float(up), "scale_down": float(down)}
     return Terrain(z=z.astype(np.float32), cell=cell, origin=(float(x[0]), float(y[0])), params=params)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TerrainMakeConfig:
+    """What ``foothold terrain make`` builds: the rough mock-up or one primitive variant."""
+
+    kind: str = "rough"  # "rough" | "primitive"
+    seed: int = 0  # rough
+    size: tuple[float, float] = (1.6, 1.6)  # rough, m
+    cell: float = DEFAULT_CELL
+    primitive: str = "step"  # primitive
+    height: float = 0.02  # primitive, m
+    rotation: float = 0.0  # primitive, deg
+
+
+def make_terrain(config: TerrainMakeConfig) -> Terrain:
+    """Builds the terrain ``config`` describes, centred on the world origin."""
+    if config.kind == "rough":
+        return rough_terrain(config.seed, config.size, cell=config.cell)
+    if config.kind == "primitive":
+        z = primitive(config.primitive, config.height, config.rotation, cell=config.cell)
+        half = -(z.shape[0] // 2) * validate_cell(config.cell)
+        return Terrain(z=z, cell=config.cell, origin=(half, half),
+                       params={"generator": "primitive", "primitive": config.primitive,
+                               "height": config.height, "rotation": config.rotation})
+    raise TerrainError(f"unknown terrain kind {config.kind!r}; expected 'rough' or 'primitive'")
