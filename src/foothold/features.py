@@ -11,9 +11,9 @@ For cell (i, j) of a height grid ``z[row, col]`` (metres; row = +y, col = +x, sq
   ``f`` (world frame) and the normal ``n`` of the part of the surface that f points into: the 5
   consecutive neighbours centred on the neighbour whose direction is nearest to the xy direction
   of f give s_k = p_k - p_ij = (dcol * cell, drow * cell, dz) (m), k = 1..5, and
-  n = sum_{k=1..4} s_k x s_{k+1}. Consecutive neighbours turn counter-clockwise, so the z part of
-  every s_k x s_{k+1} is cell^2 (times 1 or 2) whatever the heights: n points upward by
-  construction. Flat ground with horizontal f gives pi/2; a plane rising along f with slope s
+  n = sum_{k=1..4} s_k x s_{k+1}. Consecutive neighbours turn counter-clockwise by 45 deg, so
+  the z part of every s_k x s_{k+1} is cell^2 whatever the heights: n points upward by
+  construction (n_z = 4 cell^2). Flat ground with horizontal f gives pi/2; a plane rising along f with slope s
   gives pi/2 + atan(s) (alpha near pi: the surface faces the motion, good support).
   f with no horizontal part (|f_xy| <= 1e-6 |f|, e.g. a vertical push) has no direction to pick
   a sector by: n is then the full ring, sum of all 8 cyclic s_k x s_{k+1} (the mean normal, so a

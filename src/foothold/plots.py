@@ -53,7 +53,10 @@ def terrain_map(terrain, path: str | os.PathLike, *, title: str | None = None) -
 
 
 def feature_map_figure(terrain, maps: Mapping[str, np.ndarray], f, path: str | os.PathLike) -> None:
-    """K1, K2 (mm) and K3 (deg) maps side by side; K1 on a diverging scale centred on 0."""
+    """K1, K2 (mm) and K3 (deg) maps side by side; K1 and K3 on diverging scales centred on 0
+    and on 90 deg (flat ground)."""
+    from matplotlib.colors import TwoSlopeNorm
+
     extent = _terrain_extent_cm(terrain)
     k1 = np.asarray(maps["k1"]) * 1e3
     k2 = np.asarray(maps["k2"]) * 1e3
@@ -67,7 +70,10 @@ def feature_map_figure(terrain, maps: Mapping[str, np.ndarray], f, path: str | o
          float(min(k3.min(), 90 - 1e-3)), float(max(k3.max(), 90 + 1e-3))),
     ]
     for ax, (data, name, cmap, lo, hi) in zip(axes, panels):
-        image = ax.imshow(data, origin="lower", extent=extent, cmap=cmap, vmin=lo, vmax=hi,
+        centre = {"RdBu_r": 0.0, "coolwarm": 90.0}.get(cmap)  # white at K1 = 0 and K3 = 90 deg
+        norm = (TwoSlopeNorm(vcenter=centre, vmin=lo, vmax=hi) if centre is not None
+                else plt.Normalize(lo, hi))
+        image = ax.imshow(data, origin="lower", extent=extent, cmap=cmap, norm=norm,
                           interpolation="nearest")
         fig.colorbar(image, ax=ax, shrink=0.85)
         ax.set_title(name, fontsize=10)
