@@ -1,4 +1,6 @@
-"""Terrain grid maps (SPEC §2): metric height grids, validation, file I/O, MuJoCo hfields.
+"""Terrain grid maps (SPEC §2): metric height grids, validation, file I/O, MuJoCo hfields, the
+seven ground primitives of the primitive sweep (paper §4.1, Fig. 5) and the rough-terrain mock-up
+(paper §5). Shapes and sizes where the paper is silent: docs/design/terrain.md.
 
 A terrain is a height grid ``z[row, col]`` in metres (float32) with square cells of ``cell``
 metres (5 mm by default, as the paper's grid map) and an ``origin``: the world (x, y) of the
