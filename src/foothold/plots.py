@@ -199,11 +199,13 @@ def slippage_cloud(samples: Mapping[str, np.ndarray], path: str | os.PathLike, *
     ax3.set_zlabel("slippage |dp|/|f|")
     ax3.view_init(elev=22, azim=-60)
     ax2 = fig.add_subplot(1, 2, 2)
-    order = np.argsort(slip)  # draw high slippage on top
-    sc = ax2.scatter(k1[order], k2[order], c=slip[order], cmap="viridis", vmin=0.0, vmax=vmax,
-                     s=size, linewidths=0)
+    # Many samples share (K1, K2) exactly (primitives are few shapes), so single points hide
+    # each other; the mean per hexagon shows what the cloud says (the filtration idea of §4.2).
+    sc = ax2.hexbin(k1, k2, C=slip, reduce_C_function=np.mean, gridsize=45, mincnt=1,
+                    cmap="viridis", vmin=0.0, vmax=vmax, linewidths=0.2)
     ax2.set_xlabel("K1 [mm]")
     ax2.set_ylabel("K2 [mm]")
+    ax2.set_title("mean slippage per hexagon", fontsize=10)
     fig.colorbar(sc, ax=ax2, label="slippage |dp|/|f| (colour clipped at p99)")
     n_other = int(ok.size - ok.sum())
     fig.suptitle(f"Primitive sweep: slippage over (K1, K2), {int(ok.sum())} ok samples"
