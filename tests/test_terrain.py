@@ -69,13 +69,26 @@ def test_primitive_rotation_direction():
     assert z45[14, 14] > z45[6, 6] and z45[14, 6] == pytest.approx(z45[6, 14])
 
 
+def _sphere_rest_height(z: np.ndarray, radius: float = 0.01) -> float:
+    """Height of the centre of a sphere lowered onto the grid samples above the centre cell."""
+    n = z.shape[0]
+    coords = (np.arange(n) - n // 2) * DEFAULT_CELL
+    d2 = coords[None, :] ** 2 + coords[:, None] ** 2
+    under = d2 < radius**2
+    return float(np.max(z[under] + np.sqrt(radius**2 - d2[under])))
+
+
 def test_primitive_sizes_against_a_1cm_foot():
-    """A 1 cm sphere fits into the hole (the bowl is wider than the foot) and the peak's flanks
-    are steep enough to slide off (slope 2 at 4 cm)."""
-    hole = primitive("hole", 0.04, 0)
-    assert np.count_nonzero(hole[10] < 0) * DEFAULT_CELL > 0.02  # hole wider than the foot
+    """A 1 cm sphere sits in the hole (its centre ends 3 cm below where flat ground holds it) and
+    the peak's flanks (slope 2 at 4 cm, 63 deg) are steeper than a friction cone of mu = 1."""
+    flat = _sphere_rest_height(np.zeros((21, 21)))
+    assert flat == pytest.approx(0.01)
+    assert _sphere_rest_height(primitive("hole", 0.04, 0)) < flat - 0.025
+    assert _sphere_rest_height(primitive("groove", 0.04, 0)) < flat - 0.01
     peak = primitive("peak", 0.04, 0)
     assert (peak[10, 10] - peak[10, 11]) / DEFAULT_CELL == pytest.approx(2.0, rel=1e-5)
+    ridge = primitive("ridge", 0.04, 0)
+    assert (ridge[10, 10] - ridge[10, 11]) / DEFAULT_CELL == pytest.approx(2.0, rel=1e-5)
 
 
 @pytest.mark.parametrize(
