@@ -30,8 +30,8 @@ JOINTS = ("coxa", "femur", "tibia")
 
 # Coxa joint positions in the trunk frame, metres (z = 0: the trunk mid-plane).
 MOUNTS = np.array(
-    [[0.09, 0.05, 0.0], [0.0, 0.06, 0.0], [-0.09, 0.05, 0.0],
-     [0.09, -0.05, 0.0], [0.0, -0.06, 0.0], [-0.09, -0.05, 0.0]]
+    [[0.09, 0.05, 0.0], [0.0, 0.05, 0.0], [-0.09, 0.05, 0.0],
+     [0.09, -0.05, 0.0], [0.0, -0.05, 0.0], [-0.09, -0.05, 0.0]]
 )
 # Nominal footholds, trunk-frame xy, metres; on 5 mm grid nodes so that the trial worlds put
 # their primitives on cell centres. Feet + sphere radius stay inside a 30 x 30 cm box, which fits
@@ -51,7 +51,7 @@ STAND_HEIGHT = 0.06  # m, trunk centre above the ground in the `stand` keyframe 
 
 # Joint ranges, radians (rows: coxa, femur, tibia). Tibia stays bent (never straight) so that
 # the IK branch is unique and the knee never passes a singularity.
-JOINT_RANGE = np.array([[-0.9, 0.9], [-1.2, 1.5], [-2.7, -0.3]])
+JOINT_RANGE = np.array([[-0.9, 0.9], [-1.2, 1.6], [-2.8, -0.3]])
 
 MASS_TRUNK = 1.105  # kg, trunk with electronics
 MASS_LINKS = (0.045, 0.07, 0.06)  # kg, coxa (with servo), femur (with servo), tibia + foot
@@ -106,7 +106,8 @@ def leg_ik(leg, p_trunk):
     q = jnp.stack([coxa, femur, tibia], axis=-1)
     lo = jnp.asarray(JOINT_RANGE[:, 0], jnp.float32)
     hi = jnp.asarray(JOINT_RANGE[:, 1], jnp.float32)
-    in_range = jnp.all((q >= lo) & (q <= hi), axis=-1)
+    tol = 1e-5  # rad: float32 round-off at a limit must not flip the flag
+    in_range = jnp.all((q >= lo - tol) & (q <= hi + tol), axis=-1)
     return jnp.clip(q, lo, hi), in_length & in_range
 
 

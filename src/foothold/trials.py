@@ -56,7 +56,7 @@ class TrialConfig:
     dt: float = 0.002  # s
     step_length: float = 0.04  # m, commanded trunk displacement per loaded phase
     height: float = robot.STAND_HEIGHT  # m, trunk centre over the mean foothold height
-    lift: float = 0.025  # m, swing-foot clearance above its foothold
+    lift: float = 0.02  # m, swing-foot clearance above its foothold
     settle_s: float = 0.3
     lift_s: float = 0.1
     move_s: float = 0.4  # 0.04 m in 0.4 s: 0.1 m/s trunk speed

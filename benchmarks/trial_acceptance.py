@@ -1,0 +1,107 @@
+"""Physics acceptance numbers of the stance trial (docs/design/physics.md; brief criteria a, b, c).
+
+(a) no-motion creep: the trial protocol with step_length = 0 -> median foot displacement (mm)
+    over a primitive sweep sample; spread of slippage under motion between footholds
+    (p90 - p10 of |p_end - p_start|, mm) over the same sample; ratio must be >= 5.
+(b) slippage / |f| by terrain class: peaks, edges and slopes facing away from f vs holes, flat.
+(c) --mjx: MJX vs MuJoCo C on the first 64 trials: Spearman rho, median |difference|.
+
+Usage: PYTHONPATH=src python benchmarks/trial_acceptance.py [--mjx] [--trials N] [--out FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+from foothold import trials
+from foothold.runs import atomic_write_json
+from foothold.terrain import primitive_grid
+
+
+def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
+    """Every primitive variant in turn (cycled), random offsets in a +-offset square, random
+    directions in 45 deg steps."""
+    rng = np.random.default_rng(seed)
+    grid = primitive_grid()
+    variants = [grid[i % len(grid)] for i in rng.permutation(max(n_trials, len(grid)))[:n_trials]]
+    offsets = rng.uniform(-offset, offset, (n_trials, 6, 2))
+    angle = np.radians(45.0 * rng.integers(0, 8, n_trials))
+    directions = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    return variants, trials.primitive_batch(variants, offsets, directions)
+
+
+def classify(variants, result):
+    """Terrain class of each foot from its foothold features: 'flat' (K2 < 1 mm), 'hole'
+    (K1 < -2 mm), 'peak/edge' (K1 > 2 mm), 'slope away' / 'slope into' (K1 ~ 0, K2 > 1 mm,
+    K3 below / above pi/2)."""
+    k1, k2, k3 = (result.features[..., i] for i in range(3))
+    cls = np.full(k1.shape, "slope into", dtype=object)
+    cls[k3 < np.pi / 2 - 0.05] = "slope away"
+    cls[k1 > 0.002] = "peak/edge"
+    cls[k1 < -0.002] = "hole"
+    cls[k2 < 0.001] = "flat"
+    return cls
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=280)
+    parser.add_argument("--mjx", action="store_true", help="also run (c) on the first 64 trials")
+    parser.add_argument("--friction", type=float, default=None)
+    parser.add_argument("--out", default="benchmarks/results/trial_acceptance.json")
+    args = parser.parse_args(argv)
+    config = trials.TrialConfig(backend="c")
+    if args.friction is not None:
+        config = dataclasses.replace(config, friction=args.friction)
+    variants, batch = sweep_sample(args.trials)
+    t0 = time.perf_counter()
+    moving = trials.run_trials(batch, config)
+    still = trials.run_trials(batch, dataclasses.replace(config, step_length=0.0))
+    wall = time.perf_counter() - t0
+    ok = (moving.status == 0) & (still.status == 0)
+    disp_moving = np.linalg.norm(moving.p_end - moving.p_start, axis=-1)[ok] * 1e3  # mm
+    creep = np.linalg.norm(still.p_end - still.p_start, axis=-1)[ok] * 1e3
+    p10, p90 = np.percentile(disp_moving, [10, 90])
+    report = {
+        "config": dataclasses.asdict(config), "trials": args.trials, "feet_ok": int(ok.sum()),
+        "status_counts": {k: int((moving.status == v).sum()) for k, v in trials.STATUS.items()},
+        "wall_s": wall,
+        "a_median_creep_mm": float(np.median(creep)),
+        "a_creep_p90_mm": float(np.percentile(creep, 90)),
+        "a_slip_p10_mm": float(p10), "a_slip_p90_mm": float(p90),
+        "a_spread_over_creep": float((p90 - p10) / np.median(creep)),
+    }
+    cls = classify(variants, moving)
+    report["b_slippage_by_class"] = {
+        c: {"n": int(((cls == c) & ok).sum()),
+            "median": float(np.median(moving.slippage[(cls == c) & ok])),
+            "p90": float(np.percentile(moving.slippage[(cls == c) & ok], 90))}
+        for c in ("flat", "hole", "slope into", "slope away", "peak/edge") if ((cls == c) & ok).any()}
+    kinds = np.array([v[0] for v in variants])
+    report["b_slippage_by_kind"] = {
+        k: {"median": float(np.median(moving.slippage[kinds == k][ok[kinds == k]])),
+            "p90": float(np.percentile(moving.slippage[kinds == k][ok[kinds == k]], 90))}
+        for k in dict.fromkeys(kinds)}
+    if args.mjx:
+        from scipy.stats import spearmanr
+
+        sub = trials.TrialBatch(*(np.asarray(x)[:64] for x in batch))
+        t1 = time.perf_counter()
+        mjx = trials.run_trials(sub, dataclasses.replace(config, backend="mjx"))
+        both = (mjx.status == 0) & (moving.status[:64] == 0)
+        a, b = moving.slippage[:64][both], mjx.slippage[both]
+        report["c_mjx"] = {"feet": int(both.sum()), "spearman": float(spearmanr(a, b).statistic),
+                           "median_abs_diff": float(np.median(np.abs(a - b))),
+                           "median_slippage_c": float(np.median(a)),
+                           "ratio": float(np.median(np.abs(a - b)) / np.median(a)),
+                           "wall_s": time.perf_counter() - t1}
+    atomic_write_json(args.out, report)
+    print(json.dumps({k: v for k, v in report.items() if k != "config"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
