@@ -105,6 +105,8 @@ def test_clean_sweep_writes_a_complete_dataset(clean_tiny):
     assert manifest["counts"]["trials"] == 9 and manifest["counts"]["padding_trials"] == 3
     assert sum(manifest["counts"]["status"].values()) == 9 * 6
     assert manifest["schema"]["slippage"]["unit"] == "1" and manifest["schema"]["p_end"]["unit"] == "m"
+    assert set(manifest["timing"]) == {r["name"] for r in manifest["shards"]}
+    assert all(t["env_steps"] > 0 and t["trials"] == TINY.shard_trials for t in manifest["timing"].values())
     samples = dataset.load_samples(clean_tiny)
     assert samples["slippage"].shape == (9 * 6,)
     np.testing.assert_array_equal(samples["trial"], np.repeat(np.arange(9), 6))
@@ -212,3 +214,20 @@ def test_cli_quick_sweep_with_pictures(tmp_path):
     # A rerun into the same folder without --resume is a clear error, not a traceback.
     assert cli.main(["collect", "primitives", "--preset", "quick", "--out", str(out),
                      "--backend", "c", "--no-progress"]) == 2
+
+
+@pytest.mark.slow
+def test_mjx_sweep_is_deterministic_and_close_to_c(clean_tiny, tmp_path):
+    """The same tiny sweep on MJX-JAX (one compiled shape of 4 worlds): complete, identical bytes
+    on a rerun, and slippage of the ok samples rank-correlated with MuJoCo C's."""
+    from scipy.stats import spearmanr
+
+    config = dataclasses.replace(TINY, trial=dataclasses.replace(TINY.trial, backend="mjx"))
+    first = collect.collect_primitives(config, tmp_path / "mjx1", progress=False, figures=False)
+    second = collect.collect_primitives(config, tmp_path / "mjx2", progress=False, figures=False)
+    assert shard_bytes(first) == shard_bytes(second)
+    assert dataset.read_manifest(first)["backend"] == "mjx"
+    mjx, c = dataset.load_samples(first), dataset.load_samples(clean_tiny)
+    both = (mjx["status"] == 0) & (c["status"] == 0)
+    assert both.sum() >= 20
+    assert spearmanr(mjx["slippage"][both], c["slippage"][both]).statistic >= 0.7

@@ -215,7 +215,9 @@ def _new_manifest(config: SweepConfig) -> dict[str, Any]:
         "n_trials": config.n_trials,
         "n_shards": config.n_shards,
         "shards": [],
-        "shard_seconds": {},
+        # Wall time and env-steps (one world advanced one time step) of run_trials per shard,
+        # compile included where the backend compiled during that shard.
+        "timing": {},
         "counts": dataset.summarise_counts([]),
         "complete": False,
     }
@@ -266,9 +268,8 @@ def collect_primitives(
         if old.get("config_hash") != manifest["config_hash"]:
             raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {manifest['config_hash']}")
         manifest["shards"] = _kept_records(out, old)
-        manifest["shard_seconds"] = {
-            k: v for k, v in old.get("shard_seconds", {}).items() if k in {r["name"] for r in manifest["shards"]}
-        }
+        kept = {r["name"] for r in manifest["shards"]}
+        manifest["timing"] = {k: v for k, v in old.get("timing", {}).items() if k in kept}
     done = {int(r["index"]) for r in manifest["shards"]}
     todo = [i for i in range(config.n_shards) if i not in done]
     if max_shards is not None:
@@ -288,7 +289,8 @@ def collect_primitives(
             seconds = time.perf_counter() - tic
             record = dataset.write_shard(out, index, shard_arrays(plan, rows, valid, batch, result))
             manifest["shards"] = sorted([*manifest["shards"], record._asdict()], key=lambda r: r["index"])
-            manifest["shard_seconds"][record.name] = round(seconds, 3)
+            manifest["timing"][record.name] = {"seconds": round(seconds, 3), "trials": config.shard_trials,
+                                               "env_steps": int(result.steps_simulated)}
             manifest["counts"] = dataset.summarise_counts(manifest["shards"])
             manifest["complete"] = len(manifest["shards"]) == config.n_shards
             dataset.write_manifest(out, manifest)
