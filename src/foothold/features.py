@@ -13,8 +13,9 @@ For cell (i, j) of a height grid ``z[row, col]`` (metres; row = +y, col = +x, sq
   of f give s_k = p_k - p_ij = (dcol * cell, drow * cell, dz) (m), k = 1..5, and
   n = sum_{k=1..4} s_k x s_{k+1}. Consecutive neighbours turn counter-clockwise by 45 deg, so
   the z part of every s_k x s_{k+1} is cell^2 whatever the heights: n points upward by
-  construction (n_z = 4 cell^2). Flat ground with horizontal f gives pi/2; a plane rising along f with slope s
-  gives pi/2 + atan(s) (alpha near pi: the surface faces the motion, good support).
+  construction (n_z = 4 cell^2). Flat ground with horizontal f gives pi/2; a plane rising
+  along f with slope s gives pi/2 + atan(s) (alpha near pi: the surface faces the motion, good
+  support).
   f with no horizontal part (|f_xy| <= 1e-6 |f|, e.g. a vertical push) has no direction to pick
   a sector by: n is then the full ring, sum of all 8 cyclic s_k x s_{k+1} (the mean normal, so a
   downward f on flat ground gives pi). f = 0 has no angle: the public functions reject it; under
@@ -178,7 +179,8 @@ def feature_maps(z, cell: float, f) -> FeatureMaps:
 
 def cell_features(z, cell: float, rc, f) -> jax.Array:
     """K1..K3 (N, 3) of the cells ``rc`` (N, 2) int = (row, col) of grid z, with one movement
-    vector per cell ``f`` (N, 3). Same per-cell formula as :func:`feature_maps`."""
+    vector per cell ``f`` (N, 3). Same per-cell formula as :func:`feature_maps`. Concrete cells
+    off the grid raise FeatureError; traced ones (inside jit/vmap) are clipped onto the grid."""
     if not _is_traced(z, cell, rc, f):
         z = validate_heights(z, min_size=1)
         cell = validate_cell(cell)
