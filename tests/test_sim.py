@@ -1,0 +1,106 @@
+"""Simulation backends: standing smoke tests (MuJoCo C and MJX), hfield handling, backend errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from foothold import robot, sim
+from foothold.terrain import TerrainError
+
+STAND_STEPS = 2500  # 5 s at 2 ms
+SETTLED_STEP = 249  # 0.5 s: drift is measured from here (the first steps sink the feet in)
+DRIFT_TOL = 1e-3  # m
+MJX_C_TOL = 1e-3  # m: MJX (4 contacts per foot on an hfield) creeps up to ~0.5 mm in 4.5 s
+
+
+@pytest.fixture(scope="module")
+def model():
+    # a world that covers the feet: 0.36 x 0.36 m
+    return sim.build_model((73, 73), 0.005, (-0.18, -0.18))
+
+
+def _standing(model, backend):
+    q = robot.stand_pose()
+    qpos0 = np.r_[0.0, 0.0, robot.STAND_HEIGHT, 1, 0, 0, 0, q][None]
+    ctrl = np.tile(q, (1, STAND_STEPS, 1))
+    hfield = sim.hfield_batch(np.zeros((1, 73, 73)))
+    return sim.simulate(model, hfield, qpos0, np.zeros((1, model.nv)), ctrl,
+                        (SETTLED_STEP, STAND_STEPS - 1), backend=backend)
+
+
+@pytest.fixture(scope="module")
+def mjx_standing(model):
+    return _standing(model, "mjx")  # one compile (~15 s on 2 cores), shared
+
+
+def _check_standing(rec):
+    assert rec.finite.all()
+    assert np.all(np.isfinite(rec.feet)) and np.all(np.isfinite(rec.trunk_pos))
+    drift = abs(rec.trunk_pos[0, 1, 2] - rec.trunk_pos[0, 0, 2])
+    assert drift < DRIFT_TOL
+    clearance = rec.trunk_pos[0, 1, 2] - robot.TRUNK_HALF[2]
+    assert 0.015 <= clearance <= 0.070
+    assert rec.min_upright[0] > 0.999  # level
+    # feet stay put on flat ground
+    assert np.abs(rec.feet[0, 1] - rec.feet[0, 0]).max() < 1e-3
+
+
+def test_standing_still_mujoco_c(model):
+    _check_standing(_standing(model, "c"))
+
+
+def test_standing_still_mjx(mjx_standing):
+    _check_standing(mjx_standing)
+
+
+def test_mjx_matches_c_standing(model, mjx_standing):
+    c = _standing(model, "c")
+    np.testing.assert_allclose(mjx_standing.trunk_pos, c.trunk_pos, atol=MJX_C_TOL)
+    np.testing.assert_allclose(mjx_standing.feet, c.feet, atol=MJX_C_TOL)
+
+
+def test_each_world_has_its_own_terrain(model):
+    """A 2 cm plateau under the whole robot in world 1 lifts it by 2 cm relative to world 0."""
+    q = robot.stand_pose()
+    heights = np.zeros((2, 73, 73), np.float32)
+    heights[1] = 0.02
+    qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT, 1, 0, 0, 0, q], (2, 1))
+    qpos0[1, 2] += 0.02
+    rec = sim.simulate(model, sim.hfield_batch(heights), qpos0, np.zeros((2, model.nv)),
+                       np.tile(q, (2, 300, 1)), (299,), backend="c")
+    np.testing.assert_allclose(rec.feet[1, 0, :, 2] - rec.feet[0, 0, :, 2], 0.02, atol=2e-4)
+
+
+def test_hfield_batch_fixed_vertical_map():
+    z = np.zeros((2, 5, 5), np.float32)
+    z[1, 2, 2] = 0.03
+    data = sim.hfield_batch(z)
+    assert data.shape == (2, 25)
+    np.testing.assert_allclose(sim.Z_MIN + data * sim.Z_ELEVATION, z.reshape(2, -1), atol=1e-7)
+    with pytest.raises(TerrainError, match="outside the fixed hfield range"):
+        sim.hfield_batch(z + 0.06)
+    with pytest.raises(TerrainError):
+        sim.hfield_batch(np.full((1, 5, 5), np.nan))
+    with pytest.raises(TerrainError):
+        sim.hfield_batch(np.zeros((5, 5)))
+
+
+def test_backend_errors():
+    with pytest.raises(sim.BackendError, match="unknown backend"):
+        sim.resolve_backend("bullet")
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        with pytest.raises(sim.BackendError, match="warp"):
+            sim.resolve_backend("warp")
+    assert sim.resolve_backend("auto") in ("c", "mjx")
+
+
+def test_sim_config_rejects_bad_physics():
+    with pytest.raises(ValueError):
+        sim.SimConfig(cone="round")
+    with pytest.raises(ValueError):
+        sim.SimConfig(solref=(0.001, 1.0))  # below 2 dt
+    with pytest.raises(ValueError):
+        sim.SimConfig(dt=0.0)
