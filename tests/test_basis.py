@@ -19,7 +19,7 @@ from foothold.basis import (
     Genes,
     IllConditionedWarning,
     design_matrix,
-    design_matrix_levels,
+    design_matrix_grid,
     factor,
     least_squares,
     solve_gram,
@@ -130,20 +130,20 @@ def test_factor_families():
         np.testing.assert_allclose(factor(kind, 0.4, 0.0, x), 1.0)
 
 
-def test_levels_design_matrix_equals_direct(rng):
+def test_grid_design_matrix_equals_direct(rng):
     m, d = 5, 3
     genes = Genes(
         kind=jnp.asarray(rng.integers(0, 3, (m, d)), jnp.int32),
         a=jnp.asarray(rng.uniform(-1, 1, (m, d)), jnp.float32),
         b=jnp.asarray(rng.uniform(0, 3, (m, d)), jnp.float32),
     )
-    levels = np.stack([np.linspace(-1, 1, 7)] * d)
-    index = rng.integers(0, 7, (40, d))
-    Kn = np.stack([levels[j, index[:, j]] for j in range(d)], axis=1)
+    levels = np.stack([np.linspace(-1, 1, 4), np.linspace(-0.5, 1, 4), np.linspace(-1, 0.3, 4)])
+    cells = np.stack(np.unravel_index(np.arange(4**d), (4,) * d), axis=1)  # C order
+    Kn = np.stack([levels[j, cells[:, j]] for j in range(d)], axis=1)
     direct = design_matrix(genes, jnp.asarray(Kn, jnp.float32))
-    via_levels = design_matrix_levels(genes, jnp.asarray(levels, jnp.float32), jnp.asarray(index))
-    assert direct.shape == (40, m + 1)
-    np.testing.assert_allclose(via_levels, direct, rtol=1e-5, atol=1e-6)
+    on_grid = design_matrix_grid(genes, jnp.asarray(levels, jnp.float32))
+    assert direct.shape == on_grid.shape == (4**d, m + 1)
+    np.testing.assert_allclose(on_grid, direct, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(direct[:, 0], 1.0)
 
 

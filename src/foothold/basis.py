@@ -23,6 +23,7 @@ the calls into this module instead of being switched on globally.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import warnings
 from typing import NamedTuple
@@ -114,16 +115,21 @@ def design_matrix(genes: Genes, Kn):
     return jnp.concatenate([jnp.ones_like(phi[:, :1]), phi], axis=1)
 
 
-def design_matrix_levels(genes: Genes, levels, index):
-    """V for points whose feature j takes only the values ``levels[j]`` (d, L): point n has
-    ``Kn[n, j] = levels[j, index[n, j]]``. Cell means pf sit on a grid, so the factors are
-    evaluated on L values per feature instead of N: same V, far fewer transcendentals."""
-    f = factor(genes.kind[:, :, None], genes.a[:, :, None], genes.b[:, :, None], levels[None])
+def design_matrix_grid(genes: Genes, levels):
+    """V (9) on the full grid of ``levels`` (d, L): (L**d, m + 1), cells in C order.
+
+    Cell means pf sit on a regular grid, and phi_i is a product over features, so each factor is
+    evaluated on L values per feature and V is an outer product: no gather, few transcendentals.
+    Cells without a pf point get weight 0 in the fit (see ``foothold.evolve.FitData``).
+    """
+    f = factor(genes.kind[:, :, None], genes.a[:, :, None], genes.b[:, :, None], levels[None])  # (m, d, L)
+    f = jnp.concatenate([jnp.ones_like(f[:1]), f], axis=0)  # constant first
     d = levels.shape[0]
-    phi = f[:, 0, index[:, 0]]  # (m, N)
+    V = f[:, 0]
     for j in range(1, d):
-        phi = phi * f[:, j, index[:, j]]
-    return jnp.concatenate([jnp.ones_like(phi[:1]), phi], axis=0).T
+        V = V[:, :, None] * f[:, j][:, None, :]
+        V = V.reshape(V.shape[0], -1)
+    return V.T
 
 
 class GramSolution(NamedTuple):
@@ -133,23 +139,24 @@ class GramSolution(NamedTuple):
     ok: jax.Array  # False when a weighted row of V was non-finite or G overflowed
 
 
-def solve_gram(V, r, weight, active=None, *, max_condition: float = DEFAULT_MAX_CONDITION):
-    """Weighted least squares  min sum_n w_n (V_n c - r_n)^2  through the Gram system (7)-(8).
-
-    ``weight`` (N,) >= 0 (0 drops a row: held-out points, padding). ``active`` (m + 1,) bool
-    masks columns out (their coefficient is 0). Jittable and vmappable; run it in float64.
-    Non-finite values are replaced before any LAPACK call and reported through ``ok``.
-    """
-    n_cols = V.shape[1]
-    active = jnp.ones(n_cols, bool) if active is None else active
+def gram_system(V, r, weight):
+    """G = V^T W V (7) and h = V^T W r for row weights ``weight`` >= 0, with non-finite rows of
+    used points replaced by 0 (reported through ``ok``) so that inf/NaN never reach LAPACK."""
     used = weight > 0
-    finite_rows = jnp.all(jnp.isfinite(V), axis=1) | ~used
-    ok = jnp.all(finite_rows) & jnp.all(jnp.isfinite(r) | ~used)
-    sqrt_w = jnp.sqrt(jnp.where(used, weight, 0.0))
-    Vw = jnp.where(jnp.isfinite(V) & used[:, None] & active[None], V, 0.0) * sqrt_w[:, None]
-    rw = jnp.where(used & jnp.isfinite(r), r, 0.0) * sqrt_w
-    G = Vw.T @ Vw
-    h = Vw.T @ rw
+    ok = jnp.all(jnp.isfinite(V) | ~used[:, None]) & jnp.all(jnp.isfinite(r) | ~used)
+    w = jnp.where(used, weight, 0.0)
+    V0 = jnp.where(jnp.isfinite(V) & used[:, None], V, 0.0)
+    Vw = V0 * w[:, None]
+    return Vw.T @ V0, Vw.T @ jnp.where(used & jnp.isfinite(r), r, 0.0), ok
+
+
+def solve_normal_equations(G, h, active=None, *, max_condition: float = DEFAULT_MAX_CONDITION,
+                           ok=True) -> "GramSolution":
+    """Solves G c = h (8) without an inverse: unit-diagonal column scaling, a ridge when the
+    scaled matrix is ill-conditioned, then Cholesky. ``active`` (n,) bool masks columns out
+    (their coefficient is 0). Jittable and vmappable; run it in float64."""
+    n_cols = G.shape[0]
+    active = jnp.ones(n_cols, bool) if active is None else active
     ok = ok & jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(h))
     G = jnp.where(jnp.isfinite(G), G, 0.0)
     h = jnp.where(jnp.isfinite(h), h, 0.0)
@@ -160,7 +167,9 @@ def solve_gram(V, r, weight, active=None, *, max_condition: float = DEFAULT_MAX_
     Gs = G / scale[:, None] / scale[None, :]
     Gs = jnp.where(live[:, None] & live[None, :], Gs, 0.0) + jnp.diag(jnp.where(live, 0.0, 1.0))
     hs = jnp.where(live, h / scale, 0.0)
-    eig = jnp.linalg.eigvalsh(Gs)
+    # The condition number only chooses the ridge: no gradient flows through the eigenvalues
+    # (they are degenerate for masked columns, where eigh's derivative is undefined).
+    eig = jnp.linalg.eigvalsh(jax.lax.stop_gradient(Gs))
     eig_min, eig_max = jnp.maximum(eig[0], 0.0), eig[-1]
     condition = eig_max / jnp.maximum(eig_min, jnp.finfo(Gs.dtype).tiny)
     # The smallest ridge that brings the condition number down to max_condition.
@@ -175,6 +184,17 @@ def solve_gram(V, r, weight, active=None, *, max_condition: float = DEFAULT_MAX_
     coef = jnp.where(live, cs / scale, 0.0)
     ok = ok & jnp.all(jnp.isfinite(coef))
     return GramSolution(jnp.where(ok, coef, 0.0), ridge, condition, ok)
+
+
+def solve_gram(V, r, weight, active=None, *, max_condition: float = DEFAULT_MAX_CONDITION):
+    """Weighted least squares  min sum_n w_n (V_n c - r_n)^2  through the Gram system (7)-(8).
+
+    ``weight`` (N,) >= 0 (0 drops a row: held-out points, padding). ``active`` (m + 1,) bool
+    masks columns out (their coefficient is 0). Jittable and vmappable; run it in float64.
+    Non-finite values are replaced before any LAPACK call and reported through ``ok``.
+    """
+    G, h, ok = gram_system(V, r, weight)
+    return solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok)
 
 
 class LeastSquaresResult(NamedTuple):
@@ -228,3 +248,79 @@ def least_squares(V, r, *, max_condition: float = DEFAULT_MAX_CONDITION) -> Leas
         )
     residual = V_clean[finite] @ coef - r_clean[finite]
     return LeastSquaresResult(coef, ridge, condition, dropped, float(np.linalg.norm(residual)))
+
+
+def surface_values(genes: Genes, coef, low, high, K):
+    """P(K) (6) for raw features K (..., d): normalise by the learned bounds, then V c.
+    Pure jnp in the dtype of K, so a jitted caller (the gait) can use it in float32."""
+    Kn = 2.0 * (K - low) / (high - low) - 1.0
+    flat = Kn.reshape(-1, Kn.shape[-1])
+    return (design_matrix(genes, flat) @ coef).reshape(K.shape[:-1])
+
+
+_surface_values_jit = jax.jit(surface_values)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DecisionSurface:
+    """A fitted P(K1..Kd): genes (m, d), coefficients (m + 1,) with the constant first, the
+    feature bounds seen in learning, and a record of how it was fitted (``metadata``)."""
+
+    genes: Genes
+    coef: np.ndarray
+    bounds: FeatureBounds
+    metadata: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        d = len(np.asarray(self.bounds.low))
+        genes = validate_genes(self.genes, d)
+        coef = np.asarray(self.coef, dtype=np.float64)
+        if coef.shape != (genes.kind.shape[0] + 1,) or not np.isfinite(coef).all():
+            raise BasisError(f"coef must be {genes.kind.shape[0] + 1} finite values, got {coef.shape}")
+        low = np.asarray(self.bounds.low, dtype=np.float64)
+        high = np.asarray(self.bounds.high, dtype=np.float64)
+        if low.shape != high.shape or not (np.isfinite(low).all() and (high > low).all()):
+            raise BasisError("feature bounds need finite low < high for every feature")
+        object.__setattr__(self, "genes", genes)
+        object.__setattr__(self, "coef", coef)
+        object.__setattr__(self, "bounds", FeatureBounds(low, high))
+
+    @property
+    def n_features(self) -> int:
+        return len(self.bounds.low)
+
+    def predict(self, K) -> np.ndarray:
+        """P at features K (..., d) in float64 (K1, K2 in m, K3 in rad)."""
+        K = np.asarray(K, dtype=np.float64)
+        if K.ndim < 1 or K.shape[-1] != self.n_features:
+            raise BasisError(f"K must be (..., {self.n_features}), got shape {K.shape}")
+        with jax.enable_x64(True):
+            out = _surface_values_jit(
+                Genes(*(jnp.asarray(x) for x in self.genes)),
+                jnp.asarray(self.coef), jnp.asarray(self.bounds.low), jnp.asarray(self.bounds.high),
+                jnp.asarray(K.reshape(-1, self.n_features)),
+            )
+            return np.asarray(out, dtype=np.float64).reshape(K.shape[:-1])
+
+    def to_dict(self) -> dict:
+        return {
+            "types": [[TYPES[k] for k in row] for row in self.genes.kind.tolist()],
+            "a": self.genes.a.tolist(),
+            "b": self.genes.b.tolist(),
+            "coef": self.coef.tolist(),
+            "bounds_low": self.bounds.low.tolist(),
+            "bounds_high": self.bounds.high.tolist(),
+            "metadata": self.metadata,
+        }
+
+    @classmethod
+    def from_dict(cls, obj: dict) -> "DecisionSurface":
+        try:
+            kind = np.array([[TYPES.index(t) for t in row] for row in obj["types"]], dtype=np.int32)
+            genes = Genes(kind, np.asarray(obj["a"], float), np.asarray(obj["b"], float))
+            bounds = FeatureBounds(np.asarray(obj["bounds_low"], float), np.asarray(obj["bounds_high"], float))
+            return cls(genes, np.asarray(obj["coef"], float), bounds, dict(obj.get("metadata", {})))
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, BasisError):
+                raise
+            raise BasisError(f"malformed decision surface: {type(exc).__name__}: {exc}") from exc

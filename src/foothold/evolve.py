@@ -1,0 +1,559 @@
+"""Evolution of the polynomial basis of the decision surface (paper §4.2, SPEC §5).
+
+The EA searches the genes of P(K) = c_0 + sum_i c_i phi_i(K) (see ``foothold.basis``); for each
+candidate genome the coefficients c come from the float64 Gram least squares on the training pf
+points, and the fitness is the paper's sum of distances sum |P(pf) - r| over them. A whole
+population is scored in one ``vmap``; generations run in jitted ``lax.scan`` chunks, all in one
+``jax.enable_x64`` scope (MJX elsewhere in the process stays float32).
+
+Strategies, by name (all with evosax's ask/tell interface):
+- ``"paper"``: the paper's GA. A gene (one phi_i) is the unit: mutation redraws all its a, b and
+  types; two-point crossover over the gene sequence; tournament selection with elitism; a and b
+  drawn inside bounds (a from the normalised K range, b small and positive).
+- ``"cma_es"``, ``"simple_ga"``, ``"open_es"``: stock evosax strategies on a relaxed continuous
+  encoding, x in [0, 1]^(m d 3) -> type floor(3 x), a and b scaled into their bounds.
+
+Beyond the paper (SPEC §5): the number of genes m is chosen among candidates by held-out error
+(or AIC); train and held-out errors are reported side by side; an optax refinement of a and b
+(types and power exponents fixed) is kept only when it lowers the held-out error. The EA state is
+checkpointed atomically after every chunk, so an interrupted fit resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import io
+import json
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from foothold import basis, runs
+from foothold.basis import EXP, DecisionSurface, FeatureBounds, Genes
+from foothold.dataset import PfPoints, cell_means
+
+STRATEGIES = ("paper", "cma_es", "simple_ga", "open_es")
+INVALID_FITNESS = 1e30  # finite, so rank-based fitness shaping stays well defined
+
+
+class EvolveError(ValueError):
+    """A fit cannot run as configured (unknown strategy, bad sizes, stale checkpoint, ...)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EvolveConfig:
+    strategy: str = "paper"
+    population: int = 256
+    generations: int = 300  # rounded up to a whole number of chunks
+    chunk: int = 25  # generations per jitted scan (and per checkpoint)
+    n_genes: tuple[int, ...] = (4, 6, 8, 10, 12)  # candidates for m
+    selection: str = "heldout"  # "heldout" (mean |error| on held-out pf) or "aic"
+    holdout: float = 0.2  # share of pf points held out
+    a_bound: float = 1.5  # |a| <= a_bound, in normalised feature units (K range = [-1, 1])
+    b_max: float = 3.49  # 0 <= b <= b_max: power exponents round(b) in 0..3
+    mutation_rate: float = 0.1  # per gene, paper GA
+    crossover_rate: float = 0.9  # per child, paper GA
+    tournament: int = 3
+    elite: int = 2
+    relaxed_std: float = 0.15  # initial/mutation std of the stock strategies on [0, 1]
+    refine_steps: int = 300  # optax Adam steps on a, b; 0 switches the refinement off
+    refine_lr: float = 0.01
+    max_condition: float = basis.DEFAULT_MAX_CONDITION
+    bins: int | tuple[int, ...] = 12  # cell-means grid per feature (paper Fig. 6)
+    min_count: int = 3
+    seed: int = 0
+
+    def validate(self) -> "EvolveConfig":
+        if self.strategy not in STRATEGIES:
+            raise EvolveError(f"unknown strategy {self.strategy!r}; choose from {STRATEGIES}")
+        if self.selection not in ("heldout", "aic"):
+            raise EvolveError(f"selection must be 'heldout' or 'aic', got {self.selection!r}")
+        if self.population < 4 or self.population % 2:
+            raise EvolveError(f"population must be even and >= 4, got {self.population}")
+        if self.generations < 1 or self.chunk < 1:
+            raise EvolveError("generations and chunk must be >= 1")
+        if not self.n_genes or min(self.n_genes) < 1:
+            raise EvolveError(f"n_genes must be positive gene counts, got {self.n_genes}")
+        if not 0.0 <= self.holdout < 1.0:
+            raise EvolveError(f"holdout must be in [0, 1), got {self.holdout}")
+        if self.selection == "heldout" and self.holdout == 0:
+            raise EvolveError("selection 'heldout' needs holdout > 0")
+        if not (self.a_bound > 0 and self.b_max > 0 and 0 <= self.mutation_rate <= 1):
+            raise EvolveError("a_bound and b_max must be > 0, mutation_rate in [0, 1]")
+        if not 0 <= self.elite < self.population or self.tournament < 1:
+            raise EvolveError("elite must be in [0, population) and tournament >= 1")
+        return self
+
+
+# --- data and fitness ----------------------------------------------------------------------
+
+
+class FitData(NamedTuple):
+    """pf points on the full cell grid (fixed shapes): ``levels[j]`` are the normalised bin
+    centres of feature j (padded to a common L); ``r``, ``train``, ``heldout`` are per cell of the
+    L**d grid in C order; cells without a pf point (or padding) have weight 0 in both."""
+
+    levels: np.ndarray  # (d, L) float64
+    r: np.ndarray  # (L**d,) mean slippage per cell
+    train: np.ndarray  # (L**d,) 0/1
+    heldout: np.ndarray  # (L**d,) 0/1
+
+
+def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: int) -> FitData:
+    """Normalises the grid of pf points and splits its cells train / held-out at random."""
+    d = len(pf.edges)
+    n_levels = max(len(e) - 1 for e in pf.edges)
+    levels = np.stack([
+        np.pad(2.0 * (lv - bounds.low[j]) / (bounds.high[j] - bounds.low[j]) - 1.0,
+               (0, n_levels - len(lv)), mode="edge")
+        for j, lv in enumerate(pf.levels)
+    ])
+    k = len(pf.mean)
+    n_held = int(round(holdout * k)) if holdout > 0 else 0
+    if holdout > 0 and (n_held < 1 or k - n_held < 2):
+        raise EvolveError(f"{k} pf points are too few for a {holdout:.0%} held-out split")
+    held = np.zeros(k, bool)
+    held[np.random.default_rng(seed).permutation(k)[:n_held]] = True
+    cells = np.ravel_multi_index(pf.index.T, (n_levels,) * d)
+    r, train, heldout = (np.zeros(n_levels**d) for _ in range(3))
+    r[cells], train[cells], heldout[cells] = pf.mean, ~held, held
+    return FitData(levels, r, train, heldout)
+
+
+class GenomeErrors(NamedTuple):
+    train_l1: jax.Array  # sum |P - r| over training pf points (the paper's fitness)
+    heldout_l1: jax.Array
+    train_sse: jax.Array  # sum (P - r)^2 over training points (for AIC)
+    coef: jax.Array
+    ok: jax.Array
+
+
+def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -> GenomeErrors:
+    """Coefficients by Gram least squares on the training cells, then errors. Genes past
+    ``n_active`` are masked out, so every m runs on one compiled shape."""
+    V = basis.design_matrix_grid(genes, data.levels)
+    # Materialise V once: fused into its three consumers XLA would recompute it per use.
+    V = jax.lax.optimization_barrier(V)
+    active = jnp.arange(V.shape[1]) <= n_active  # column 0 is the constant
+    G, h, ok = basis.gram_system(V, data.r, data.train)
+    sol = basis.solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok)
+    used = (data.train + data.heldout) > 0
+    err = jnp.where(used, V @ sol.coef - data.r, 0.0)
+    ok = sol.ok & jnp.all(jnp.isfinite(err))
+    l1 = jnp.abs(err)
+    return GenomeErrors(
+        jnp.where(ok, jnp.sum(data.train * l1), INVALID_FITNESS),
+        jnp.where(ok, jnp.sum(data.heldout * l1), INVALID_FITNESS),
+        jnp.where(ok, jnp.sum(data.train * err**2), INVALID_FITNESS),
+        sol.coef,
+        ok,
+    )
+
+
+def population_fitness(genes: Genes, data: FitData, n_active, max_condition: float):
+    """Fitness of a population (P, m, d) of genomes in one vmap."""
+    errors = jax.vmap(genome_errors, in_axes=(0, None, None, None))(genes, data, n_active, max_condition)
+    return errors.train_l1
+
+
+# --- the paper's GA on the ask/tell interface ----------------------------------------------
+
+
+@struct.dataclass
+class PaperGAState:
+    population: Genes
+    fitness: jax.Array
+    best_solution: Genes
+    best_fitness: jax.Array
+    generation_counter: jax.Array
+
+
+@struct.dataclass
+class PaperGAParams:
+    mutation_rate: float
+    crossover_rate: float
+    a_bound: float
+    b_max: float
+
+
+class PaperGA:
+    """Belter's GA: genes are the units of crossover (two-point) and mutation (full redraw)."""
+
+    def __init__(self, population_size: int, n_genes: int, n_features: int, *, tournament: int = 3, elite: int = 2):
+        self.population_size, self.n_genes, self.n_features = population_size, n_genes, n_features
+        self.tournament, self.elite = tournament, elite
+
+    def random_genes(self, key, shape, params: PaperGAParams) -> Genes:
+        k_kind, k_a, k_b = jax.random.split(key, 3)
+        full = (*shape, self.n_features)
+        return Genes(
+            jax.random.randint(k_kind, full, 0, EXP + 1).astype(jnp.int32),
+            jax.random.uniform(k_a, full, minval=-params.a_bound, maxval=params.a_bound),
+            jax.random.uniform(k_b, full, minval=0.0, maxval=params.b_max),
+        )
+
+    def init(self, key, population: Genes, fitness, params: PaperGAParams) -> PaperGAState:
+        best = jnp.argmin(fitness)
+        return PaperGAState(
+            population=population,
+            fitness=fitness,
+            best_solution=jax.tree.map(lambda x: x[best], population),
+            best_fitness=fitness[best],
+            generation_counter=jnp.asarray(0),
+        )
+
+    def ask(self, key, state: PaperGAState, params: PaperGAParams) -> tuple[Genes, PaperGAState]:
+        P, M = self.population_size, self.n_genes
+        k_sel, k_cut, k_cross, k_mut, k_new = jax.random.split(key, 5)
+        entrants = jax.random.randint(k_sel, (P, 2, self.tournament), 0, P)
+        winners = jnp.take_along_axis(
+            entrants, jnp.argmin(state.fitness[entrants], axis=-1)[..., None], axis=-1
+        )[..., 0]
+        mother = jax.tree.map(lambda x: x[winners[:, 0]], state.population)
+        father = jax.tree.map(lambda x: x[winners[:, 1]], state.population)
+        # Two-point crossover: genes [lo, hi) come from the second parent.
+        cuts = jnp.sort(jax.random.randint(k_cut, (P, 2), 0, M + 1), axis=1)
+        pos = jnp.arange(M)[None]
+        from_father = (pos >= cuts[:, :1]) & (pos < cuts[:, 1:]) & (
+            jax.random.uniform(k_cross, (P, 1)) < params.crossover_rate
+        )
+        child = jax.tree.map(lambda m, f: jnp.where(from_father[..., None], f, m), mother, father)
+        # Mutation redraws every a, b and type of a gene.
+        mutate = jax.random.uniform(k_mut, (P, M)) < params.mutation_rate
+        fresh = self.random_genes(k_new, (P, M), params)
+        child = jax.tree.map(lambda c, n: jnp.where(mutate[..., None], n, c), child, fresh)
+        # Elitism: the best genomes so far pass unchanged.
+        elite_idx = jnp.argsort(state.fitness)[: self.elite]
+        child = jax.tree.map(lambda c, p: c.at[: self.elite].set(p[elite_idx]), child, state.population)
+        return child, state
+
+    def tell(self, key, population: Genes, fitness, state: PaperGAState, params: PaperGAParams):
+        best = jnp.argmin(fitness)
+        better = fitness[best] < state.best_fitness
+        state = state.replace(
+            population=population,
+            fitness=fitness,
+            best_solution=jax.tree.map(
+                lambda new, old: jnp.where(better, new[best], old), population, state.best_solution
+            ),
+            best_fitness=jnp.where(better, fitness[best], state.best_fitness),
+            generation_counter=state.generation_counter + 1,
+        )
+        return state, {"best_fitness": state.best_fitness}
+
+
+# --- strategies behind one interface --------------------------------------------------------
+
+
+class _Strategy(NamedTuple):
+    init: Callable  # key -> state (evaluates the initial population where the strategy needs it)
+    step: Callable  # (state, key) -> (state, best fitness of the generation)
+    best: Callable  # state -> (Genes, fitness)
+
+
+def _decode_relaxed(x, n_genes: int, n_features: int, config: EvolveConfig) -> Genes:
+    u = jnp.clip(x.reshape(*x.shape[:-1], n_genes, n_features, 3), 0.0, 1.0)
+    kind = jnp.minimum(jnp.floor(3.0 * u[..., 0]), 2).astype(jnp.int32)
+    return Genes(kind, config.a_bound * (2.0 * u[..., 1] - 1.0), config.b_max * u[..., 2])
+
+
+@functools.lru_cache(maxsize=16)
+def _strategy(config: EvolveConfig, n_genes: int, n_features: int):
+    """Builds the strategy and a jitted chunk of generations; cached per config and shape."""
+    import evosax.algorithms as ea
+    import optax
+
+    P = config.population
+    fitness = functools.partial(population_fitness, max_condition=config.max_condition)
+
+    if config.strategy == "paper":
+        ga = PaperGA(P, n_genes, n_features, tournament=config.tournament, elite=config.elite)
+        params = PaperGAParams(config.mutation_rate, config.crossover_rate, config.a_bound, config.b_max)
+
+        def init(key, data, n_active):
+            k_pop, k_init = jax.random.split(key)
+            pop = ga.random_genes(k_pop, (P, n_genes), params)
+            return ga.init(k_init, pop, fitness(pop, data, n_active), params)
+
+        def step(state, key, data, n_active):
+            k_ask, k_tell = jax.random.split(key)
+            pop, state = ga.ask(k_ask, state, params)
+            state, _ = ga.tell(k_tell, pop, fit := fitness(pop, data, n_active), state, params)
+            return state, jnp.min(fit)
+
+        def best(state):
+            return state.best_solution, state.best_fitness
+
+    else:
+        dim = n_genes * n_features * 3
+        template = jnp.zeros(dim)
+        decode = functools.partial(_decode_relaxed, n_genes=n_genes, n_features=n_features, config=config)
+        std = optax.constant_schedule(config.relaxed_std)
+        if config.strategy == "cma_es":
+            algo = ea.CMA_ES(P, template)
+            params = algo.default_params.replace(std_init=config.relaxed_std)
+        elif config.strategy == "open_es":
+            algo = ea.Open_ES(P, template, optimizer=optax.adam(0.02), std_schedule=std)
+            params = algo.default_params
+        else:
+            algo = ea.SimpleGA(P, template, std_schedule=std)
+            params = algo.default_params.replace(crossover_rate=0.5)
+        population_based = config.strategy == "simple_ga"
+
+        def init(key, data, n_active):
+            k_pop, k_init = jax.random.split(key)
+            x = jax.random.uniform(k_pop, (P, dim))
+            if population_based:
+                return algo.init(k_init, x, fitness(decode(x), data, n_active), params)
+            return algo.init(k_init, x[0], params)
+
+        def step(state, key, data, n_active):
+            k_ask, k_tell = jax.random.split(key)
+            x, state = algo.ask(k_ask, state, params)
+            fit = fitness(decode(x), data, n_active)
+            state, _ = algo.tell(k_tell, x, fit, state, params)
+            return state, jnp.min(fit)
+
+        def best(state):
+            return decode(state.best_solution), state.best_fitness
+
+    @jax.jit
+    def run_chunk(state, keys, data, n_active):
+        return jax.lax.scan(lambda s, k: step(s, k, data, n_active), state, keys)
+
+    return _Strategy(jax.jit(init), run_chunk, jax.jit(best))
+
+
+# --- one EA run with checkpoints -------------------------------------------------------------
+
+
+class EvolveResult(NamedTuple):
+    genes: Genes  # numpy (n_genes_max, d); only the first n_active genes count
+    fitness: float  # best training sum |P - r|
+    history: np.ndarray  # best fitness of each generation
+    generations: int
+
+
+def _save_checkpoint(path: Path, state, chunk: int, history: np.ndarray, tag: str) -> None:
+    leaves = jax.tree_util.tree_leaves(state)
+    buf = io.BytesIO()
+    np.savez(
+        buf, meta=np.array(json.dumps({"chunk": chunk, "tag": tag, "n_leaves": len(leaves)})),
+        history=history, **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)},
+    )
+    runs.atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_checkpoint(path: Path, template, tag: str):
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+            leaves_t, treedef = jax.tree_util.tree_flatten(template)
+            if meta.get("tag") != tag or meta.get("n_leaves") != len(leaves_t):
+                raise EvolveError(f"checkpoint {path} belongs to another fit; delete it or choose a new --out")
+            leaves = [np.asarray(f[f"leaf_{i}"]) for i in range(len(leaves_t))]
+            history = np.asarray(f["history"])
+    except (OSError, KeyError, ValueError) as exc:
+        if isinstance(exc, EvolveError):
+            raise
+        raise EvolveError(f"checkpoint {path} is unreadable ({exc}); delete it to start afresh") from exc
+    for got, want in zip(leaves, leaves_t):
+        if got.shape != want.shape or got.dtype != want.dtype:
+            raise EvolveError(f"checkpoint {path} has arrays of other shapes; delete it to start afresh")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]), int(meta["chunk"]), history
+
+
+def evolve(
+    key, data: FitData, n_active: int, config: EvolveConfig, *,
+    n_genes: int | None = None, checkpoint: str | Path | None = None,
+    on_chunk: Callable[[int], None] | None = None, progress: bool = True,
+) -> EvolveResult:
+    """Runs the EA for genomes of ``n_active`` genes (padded to ``n_genes``) on ``data``.
+
+    With ``checkpoint`` the state is written atomically after every chunk and a matching
+    checkpoint found there is resumed; chunk keys are ``fold_in(key, chunk)``, so a resumed run
+    ends where an uninterrupted one would. ``on_chunk(chunk)`` is called after each save.
+    """
+    from tqdm.auto import tqdm
+
+    config.validate()
+    n_genes = n_active if n_genes is None else n_genes
+    d = data.levels.shape[0]
+    n_chunks = -(-config.generations // config.chunk)
+    strategy = _strategy(config, n_genes, d)
+    tag = runs.config_hash({"config": config, "n_genes": n_genes, "n_active": n_active,
+                            "data": [np.asarray(x).tolist() for x in data]})
+    path = Path(checkpoint) if checkpoint is not None else None
+    with jax.enable_x64(True):
+        jdata = FitData(*(jnp.asarray(x) for x in data))
+        k_init, k_run = jax.random.split(key)
+        state = strategy.init(k_init, jdata, n_active)
+        start, history = 0, np.zeros(0)
+        if path is not None and path.exists():
+            state, start, history = _load_checkpoint(path, state, tag)
+        bar = tqdm(total=n_chunks * config.chunk, initial=start * config.chunk, disable=not progress,
+                   desc=f"EA {config.strategy} m={n_active}", leave=False)
+        for chunk in range(start, n_chunks):
+            keys = jax.random.split(jax.random.fold_in(k_run, chunk), config.chunk)
+            state, best_per_gen = strategy.step(state, keys, jdata, n_active)
+            history = np.concatenate([history, np.asarray(best_per_gen)])
+            if path is not None:
+                _save_checkpoint(path, state, chunk + 1, history, tag)
+            bar.update(config.chunk)
+            bar.set_postfix(best=float(history.min()))
+            if on_chunk is not None:
+                on_chunk(chunk + 1)
+        bar.close()
+        genes, fitness = strategy.best(state)
+        genes = Genes(np.asarray(genes.kind), np.asarray(genes.a, np.float64), np.asarray(genes.b, np.float64))
+        return EvolveResult(genes, float(fitness), history, n_chunks * config.chunk)
+
+
+# --- model selection, refinement, the fitted surface -----------------------------------------
+
+
+class CandidateFit(NamedTuple):
+    n_genes: int
+    genes: Genes  # numpy (n_genes, d)
+    train_mae: float  # mean |P - r| over training pf points
+    heldout_mae: float
+    aic: float  # n ln(SSE / n) + 2 (m + 1) on the training points
+
+
+@functools.partial(jax.jit, static_argnames=("max_condition",))
+def _errors_jit(genes, data, n_active, max_condition):
+    return genome_errors(genes, data, n_active, max_condition)
+
+
+def _candidate(genes: Genes, data: FitData, n_active: int, config: EvolveConfig) -> CandidateFit:
+    with jax.enable_x64(True):
+        e = _errors_jit(Genes(*(jnp.asarray(x) for x in genes)), FitData(*map(jnp.asarray, data)),
+                        n_active, config.max_condition)
+        train_l1, held_l1, sse = float(e.train_l1), float(e.heldout_l1), float(e.train_sse)
+    n_train, n_held = float(data.train.sum()), float(data.heldout.sum())
+    aic = n_train * np.log(max(sse, 1e-300) / n_train) + 2.0 * (n_active + 1)
+    genes = Genes(*(np.asarray(x)[:n_active] for x in genes))
+    return CandidateFit(n_active, genes, train_l1 / n_train,
+                        held_l1 / n_held if n_held else float("nan"), float(aic))
+
+
+def refine(genes: Genes, data: FitData, config: EvolveConfig) -> Genes:
+    """Adam on a and b with types fixed (power exponents round(b) stay fixed: round has zero
+    gradient); c is re-solved inside the loss (variable projection), loss = training SSE."""
+    import optax
+
+    n_active = genes.kind.shape[0]
+    kind = jnp.asarray(genes.kind)
+    opt = optax.adam(config.refine_lr)
+
+    def loss(ab, data):
+        g = Genes(kind, ab[0], ab[1])
+        e = genome_errors(g, data, n_active, config.max_condition)
+        return e.train_sse / jnp.sum(data.train)
+
+    @jax.jit
+    def run(ab, data):
+        def step(carry, _):
+            ab, state = carry
+            grads = jax.grad(loss)(ab, data)
+            grads = jax.tree.map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
+            updates, state = opt.update(grads, state, ab)
+            a, b = optax.apply_updates(ab, updates)
+            ab = (jnp.clip(a, -config.a_bound, config.a_bound), jnp.clip(b, 0.0, config.b_max))
+            return (ab, state), None
+
+        (ab, _), _ = jax.lax.scan(step, (ab, opt.init(ab)), None, length=config.refine_steps)
+        return ab
+
+    with jax.enable_x64(True):
+        a, b = run((jnp.asarray(genes.a), jnp.asarray(genes.b)), FitData(*map(jnp.asarray, data)))
+        return Genes(np.asarray(genes.kind), np.asarray(a, np.float64), np.asarray(b, np.float64))
+
+
+def fit_pf(
+    pf: PfPoints, bounds: FeatureBounds, config: EvolveConfig = EvolveConfig(), *,
+    key=None, checkpoint_dir: str | Path | None = None, progress: bool = True,
+) -> DecisionSurface:
+    """EA over the basis for every candidate m, selection by held-out error or AIC, optional
+    optax refinement, final float64 least squares on the training cells."""
+    config.validate()
+    if len(pf.edges) != len(bounds.low):
+        raise EvolveError(f"pf has {len(pf.edges)} features, bounds {len(bounds.low)}")
+    key = jax.random.key(config.seed) if key is None else key
+    data = make_fit_data(pf, bounds, holdout=config.holdout, seed=config.seed)
+    n_max = max(config.n_genes)
+    folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    candidates = []
+    for n_active in sorted(set(config.n_genes)):
+        ckpt = folder / f"ea_{config.strategy}_m{n_active}.npz" if folder is not None else None
+        result = evolve(jax.random.fold_in(key, n_active), data, n_active, config, n_genes=n_max,
+                        checkpoint=ckpt, progress=progress)
+        candidates.append((_candidate(result.genes, data, n_active, config), result))
+    score = (lambda c: c.heldout_mae) if config.selection == "heldout" else (lambda c: c.aic)
+    chosen, result = min(candidates, key=lambda cr: score(cr[0]))
+    refined = None
+    if config.refine_steps > 0:
+        tuned = _candidate(refine(chosen.genes, data, config), data, chosen.n_genes, config)
+        refined = {"train_mae": tuned.train_mae, "heldout_mae": tuned.heldout_mae,
+                   "kept": bool(tuned.heldout_mae < chosen.heldout_mae)}
+        if refined["kept"]:
+            chosen = tuned
+    # Final coefficients in float64 through the host solver (ridge warning and record there).
+    train = data.train > 0
+    with jax.enable_x64(True):
+        V = np.asarray(jax.jit(basis.design_matrix_grid)(
+            Genes(*map(jnp.asarray, chosen.genes)), jnp.asarray(data.levels)))
+    solution = basis.least_squares(V[train], data.r[train], max_condition=config.max_condition)
+    metadata = {
+        "strategy": config.strategy,
+        "selection": config.selection,
+        "n_genes": chosen.n_genes,
+        "train_mae": chosen.train_mae,
+        "heldout_mae": chosen.heldout_mae,
+        "n_pf_points": int(len(pf.mean)),
+        "n_train": int(train.sum()),
+        "n_heldout": int(data.heldout.sum()),
+        "candidates": [
+            {"n_genes": c.n_genes, "train_mae": c.train_mae, "heldout_mae": c.heldout_mae,
+             "aic": c.aic, "ea_fitness": r.fitness, "generations": r.generations}
+            for c, r in candidates
+        ],
+        "refinement": refined,
+        "least_squares": {"ridge": solution.ridge, "condition": solution.condition,
+                          "dropped_rows": solution.dropped_rows},
+        "config": runs.to_jsonable(config),
+    }
+    return DecisionSurface(chosen.genes, solution.coef, bounds, metadata)
+
+
+def prepare_pf(K, r, config: EvolveConfig = EvolveConfig()) -> tuple[PfPoints, FeatureBounds]:
+    """Cell means pf of a sample cloud (K (N, d), slippage r (N,)) and the feature bounds seen
+    in learning (the finite sample range, used by the scorer's exclusions)."""
+    K = np.asarray(K, dtype=np.float64)
+    r = np.asarray(r, dtype=np.float64)
+    if K.ndim != 2 or r.shape != (K.shape[0],):
+        raise EvolveError(f"K must be (N, d) and r (N,), got {K.shape} and {r.shape}")
+    finite = np.isfinite(K).all(axis=1) & np.isfinite(r)
+    if finite.sum() < 2:
+        raise EvolveError("fewer than two samples with finite features and slippage")
+    bounds = FeatureBounds.from_data(K[finite])
+    pf = cell_means(K[finite], r[finite], bins=config.bins, min_count=config.min_count,
+                    ranges=list(zip(bounds.low, bounds.high)))
+    return pf, bounds
+
+
+def fit_decision_surface(
+    K, r, config: EvolveConfig = EvolveConfig(), *, key=None,
+    checkpoint_dir: str | Path | None = None, progress: bool = True,
+) -> DecisionSurface:
+    """Learns P(K) from samples (paper §4.2): cell means pf of the cloud, then ``fit_pf``."""
+    config.validate()
+    pf, bounds = prepare_pf(K, r, config)
+    surface = fit_pf(pf, bounds, config, key=key, checkpoint_dir=checkpoint_dir, progress=progress)
+    surface.metadata["n_samples"] = int(pf.count.sum())
+    return surface
