@@ -128,6 +128,80 @@ def _cmd_collect_primitives(args: argparse.Namespace) -> int:
 
 # --- fit / score --------------------------------------------------------------------------
 
+FIT_STRATEGIES = ("paper", "cma_es", "simple_ga", "open_es")  # foothold.evolve.STRATEGIES
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split(","))
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.split(","))
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(v.strip().lower() for v in text.split(",") if v.strip())
+
+
+@_group
+def _add_fit_score(sub: argparse._SubParsersAction) -> None:
+    fit = sub.add_parser("fit", help="learn the decision surface from a dataset (paper §4.2)")
+    fit.add_argument("--data", required=True, help="dataset run folder, e.g. runs/sweep_paper")
+    fit.add_argument("--out", required=True, help="fit run folder, e.g. runs/fit_paper")
+    fit.add_argument("--features", type=_names, default=("k1", "k2", "k3"), help="e.g. k1,k2 or k1,k2,k3")
+    fit.add_argument("--strategy", choices=FIT_STRATEGIES, default="paper")
+    fit.add_argument("--population", type=int, default=256)
+    fit.add_argument("--generations", type=int, default=300)
+    fit.add_argument("--genes", type=_ints, default=(4, 6, 8, 10, 12), help="candidate m, e.g. 4,8,12")
+    fit.add_argument("--selection", choices=("heldout", "aic"), default="heldout")
+    fit.add_argument("--bins", type=int, default=12, help="cell-means grid bins per feature")
+    fit.add_argument("--min-count", type=int, default=3, help="samples needed per pf cell")
+    fit.add_argument("--refine-steps", type=int, default=300, help="optax steps (0: no refinement)")
+    fit.add_argument("--threshold-quantile", type=float, default=0.9,
+                     help="Q threshold (weak footholds) = this quantile of the pf slippage")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fit.set_defaults(func=_cmd_fit)
+
+    score = sub.add_parser("score", help="assess a terrain with a fitted scorer (paper §4.3, eq. (14))")
+    score.add_argument("--terrain", required=True, help="terrain .npy (with its .json sidecar)")
+    score.add_argument("--scorer", required=True, help="scorer.json written by `foothold fit`")
+    score.add_argument("--out", required=True, help="output folder")
+    score.add_argument("--f", type=_floats, default=(-0.04, 0.0, 0.0),
+                       help="foot movement in stance fx,fy,fz (world frame, m)")
+    score.add_argument("--center", type=_floats, default=None, help="local map centre x,y (m)")
+    score.add_argument("--leg", default="LF", help="leg whose workspace excludes cells")
+    score.set_defaults(func=_cmd_score)
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from foothold import evolve, scorer
+
+    config = scorer.FitRunConfig(
+        data=args.data, features=args.features, threshold_quantile=args.threshold_quantile,
+        evolve=evolve.EvolveConfig(
+            strategy=args.strategy, population=args.population, generations=args.generations,
+            n_genes=args.genes, selection=args.selection, bins=args.bins, min_count=args.min_count,
+            refine_steps=args.refine_steps, seed=args.seed,
+        ),
+    )
+    fitted = scorer.fit_run(config, args.out, progress=not args.no_progress)
+    meta = fitted.surface.metadata
+    print(f"{args.out}: m = {meta['n_genes']}, train MAE {meta['train_mae']:.4g}, "
+          f"held-out MAE {meta['heldout_mae']:.4g}")
+    return 0
+
+
+def _cmd_score(args: argparse.Namespace) -> int:
+    from foothold import scorer
+
+    config = scorer.ScoreRunConfig(terrain=args.terrain, scorer=args.scorer, f=args.f,
+                                   center=args.center, leg=args.leg)
+    result = scorer.score_run(config, args.out)
+    print(f"{args.out}: foothold at local-map cell {result.best_rc[0].tolist()}, Q = {float(result.best_q[0]):.4g}")
+    return 0
+
+
 # --- run (the whole pipeline) -------------------------------------------------------------
 
 

@@ -252,3 +252,84 @@ def slippage_by_primitive(samples: Mapping[str, np.ndarray], path: str | os.Path
     fig.tight_layout()
     runs.atomic_savefig(fig, path, dpi=120)
     plt.close(fig)
+
+
+# --- learning: decision surface (Fig. 7) and local-map assessment (Fig. 8) -------------------
+
+
+def decision_surface_figure(surface, pf, path: str | os.PathLike, *, fixed=None,
+                            resolution: int = 40) -> None:
+    """Paper Fig. 7: the learned P over (K1, K2) with its pf points. ``surface`` has
+    ``predict(K)`` and ``bounds``; ``pf`` is a ``foothold.dataset.PfPoints``. Features past K2
+    are held at ``fixed`` (default: their median over the pf points); pf points are drawn at
+    their own K1, K2 whatever their K3."""
+    low, high = np.asarray(surface.bounds.low), np.asarray(surface.bounds.high)
+    d = len(low)
+    centers = np.asarray(pf.centers)
+    fixed = np.median(centers[:, 2:], axis=0) if fixed is None else np.atleast_1d(fixed)
+    g1 = np.linspace(low[0], high[0], resolution)
+    g2 = np.linspace(low[1], high[1], resolution) if d > 1 else np.zeros(1)
+    k1, k2 = np.meshgrid(g1, g2)
+    grid = np.stack([k1, k2][:d] + [np.full_like(k1, v) for v in fixed[: max(d - 2, 0)]], axis=-1)
+    q = surface.predict(grid)
+
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_surface(k1, k2, q, cmap="viridis", alpha=0.6, linewidth=0, antialiased=True)
+    k2_points = centers[:, 1] if d > 1 else np.zeros(len(centers))
+    ax.scatter(centers[:, 0], k2_points, pf.mean, c="crimson", s=8, depthshade=False,
+               label=f"pf points ({len(pf.mean)})")
+    ax.set_xlabel("K1 [m]")
+    ax.set_ylabel("K2 [m]")
+    ax.set_zlabel("P (slippage)")
+    extra = "" if d < 3 else f", K3 = {fixed[0]:.2f} rad"
+    ax.set_title(f"Decision surface (m = {len(surface.coef) - 1}{extra})")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=120)
+    plt.close(fig)
+
+
+def local_map_assessment(heights, cell: float, q, verdict, best_rc, path: str | os.PathLike, *,
+                         names: Sequence[str] = ("ok", "unreachable", "unknown", "weak")) -> None:
+    """Paper Fig. 8: a local map's terrain (surface, cm) with each cell's Q as a bar (shorter
+    = better foothold), excluded cells marked by reason and the chosen foothold. ``heights``,
+    ``q`` and ``verdict`` are (n, n) arrays (row = +y, col = +x); ``best_rc`` (row, col)."""
+    heights = np.asarray(heights, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    verdict = np.asarray(verdict)
+    n_rows, n_cols = heights.shape
+    x = (np.arange(n_cols) - n_cols // 2) * cell * 100
+    y = (np.arange(n_rows) - n_rows // 2) * cell * 100
+    X, Y = np.meshgrid(x, y)
+    Z = heights * 100
+
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_surface(X, Y, Z, color="0.8", alpha=0.5, linewidth=0)
+    ok = verdict == 0
+    finite_q = q[ok & np.isfinite(q)]
+    if finite_q.size:
+        span = max(np.ptp(finite_q), 1e-9)
+        bar = 0.1 + 1.4 * (q - finite_q.min()) / span  # cm of bar per unit of Q, for legibility
+        for r, c in zip(*np.nonzero(ok)):
+            ax.plot([X[r, c]] * 2, [Y[r, c]] * 2, [Z[r, c], Z[r, c] + bar[r, c]], color="tab:blue", lw=1.5)
+    markers = {1: ("x", "black"), 2: ("s", "tab:orange"), 3: ("^", "tab:red")}
+    for code, (marker, colour) in markers.items():
+        sel = verdict == code
+        if sel.any():
+            ax.scatter(X[sel], Y[sel], Z[sel], marker=marker, color=colour, s=14, depthshade=False,
+                       label=names[code])
+    br, bc = int(best_rc[0]), int(best_rc[1])
+    if ok.any():
+        ax.scatter([X[br, bc]], [Y[br, bc]], [Z[br, bc]], marker="*", color="lime", s=120,
+                   edgecolor="black", depthshade=False, label="chosen foothold (min Q)")
+    ax.plot([], [], color="tab:blue", label="assessment Q (bar)")
+    ax.set_xlabel("x [cm]")
+    ax.set_ylabel("y [cm]")
+    ax.set_zlabel("z [cm]")
+    ax.set_title("Local map assessment")
+    ax.legend(loc="upper left", fontsize="small")
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,369 @@
+"""Foothold scorer for regular operation (paper §4.3, eq. (14); SPEC §6).
+
+Each cell (i, j) of a leg's 15 x 15 local map (7.5 x 7.5 cm around its nominal foothold) gets
+
+    Q(i, j) = P(K1, K2, K3) + k * K4,     k = 8 per metre, K4 in metres (eq. (5)),
+
+where P is the learned decision surface (``foothold.basis.DecisionSurface``, slippage units).
+Cells are excluded when the leg cannot reach them (IK, a boolean mask from
+``foothold.robot.reachable_mask``), when Q exceeds a threshold (weak support), or when their
+features lie outside the bounds seen in learning (unknown terrain). The foothold is the argmin
+of Q over the remaining cells. ``assess_local_maps`` is pure jnp, batched over any leading axes
+(legs, candidate maps), and runs in the caller's dtype, so a jitted gait may call it in float32;
+``Scorer`` wraps it in float64 with input checks and JSON save/load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from foothold import runs
+from foothold.basis import BasisError, DecisionSurface, Genes, surface_values
+
+K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
+LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)
+FORMAT_VERSION = 1
+FORMAT_NAME = "foothold.scorer"
+
+# Per-cell verdicts; the lowest code that applies is reported.
+EXCLUSION = {"ok": 0, "unreachable": 1, "unknown": 2, "weak": 3}
+
+
+class ScorerFormatError(ValueError):
+    """A scorer file is malformed, of another format or version, or doesn't fit the query."""
+
+
+class Assessment(NamedTuple):
+    q: jax.Array  # (..., n, n) Q per cell (inf where P is undefined)
+    verdict: jax.Array  # (..., n, n) int8, EXCLUSION codes
+    best_rc: jax.Array  # (..., 2) int32 (row, col) of the chosen foothold in the local map
+    best_q: jax.Array  # (...,) Q there (inf when no cell is admissible)
+    found: jax.Array  # (...,) bool: some cell was admissible
+
+
+def assess_local_maps(surface: tuple, features, k4, reachable, *, k: float, q_threshold: float,
+                      tolerance: float = 0.0) -> Assessment:
+    """Q, exclusions and argmin for local maps. ``surface`` = (genes, coef, low, high) arrays;
+    ``features`` (..., n, n, d) with K1, K2 in m and K3 in rad; ``k4`` (..., n, n) in m;
+    ``reachable`` (..., n, n) bool. Broadcasts k4 / reachable over the leading axes."""
+    genes, coef, low, high = surface
+    batch = features.shape[:-3]
+    n_rows, n_cols = features.shape[-3:-1]
+    p = surface_values(genes, coef, low, high, features)
+    q = p + k * k4
+    span = high - low
+    inside = jnp.all((features >= low - tolerance * span) & (features <= high + tolerance * span), axis=-1)
+    finite = jnp.isfinite(q) & jnp.all(jnp.isfinite(features), axis=-1)
+    reachable = jnp.broadcast_to(reachable, q.shape)
+    verdict = jnp.where(
+        ~reachable, EXCLUSION["unreachable"],
+        jnp.where(~(inside & finite), EXCLUSION["unknown"],
+                  jnp.where(q > q_threshold, EXCLUSION["weak"], EXCLUSION["ok"])),
+    ).astype(jnp.int8)
+    q = jnp.where(finite, q, jnp.inf)
+    candidates = jnp.where(verdict == EXCLUSION["ok"], q, jnp.inf).reshape(*batch, n_rows * n_cols)
+    best = jnp.argmin(candidates, axis=-1)
+    best_q = jnp.min(candidates, axis=-1)
+    best_rc = jnp.stack([best // n_cols, best % n_cols], axis=-1).astype(jnp.int32)
+    return Assessment(q, verdict, best_rc, best_q, jnp.isfinite(best_q))
+
+
+@jax.jit
+def _assess_jit(surface, features, k4, reachable, k, q_threshold, tolerance):
+    return assess_local_maps(surface, features, k4, reachable, k=k, q_threshold=q_threshold,
+                             tolerance=tolerance)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ScorerConfig:
+    k: float = K_DISTANCE  # 1/m
+    q_threshold: float = np.inf  # Q above this: weak foothold, excluded
+    bounds_tolerance: float = 0.0  # share of each feature's learned range allowed outside it
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scorer:
+    """A decision surface plus the constants of eq. (14) and the exclusion rules."""
+
+    surface: DecisionSurface
+    config: ScorerConfig = ScorerConfig()
+    features: tuple[str, ...] = ("k1", "k2", "k3")
+
+    def __post_init__(self):
+        if len(self.features) != self.surface.n_features:
+            raise ScorerFormatError(f"features {self.features} do not match the surface's "
+                                    f"{self.surface.n_features} inputs")
+        if not set(self.features) <= {"k1", "k2", "k3"}:
+            raise ScorerFormatError(f"scorer features must be among k1, k2, k3, got {self.features}")
+        if not (np.isfinite(self.config.k) and self.config.k >= 0):
+            raise ScorerFormatError(f"k must be finite and >= 0, got {self.config.k}")
+
+    def _surface_arrays(self):
+        s = self.surface
+        return (Genes(*(jnp.asarray(x) for x in s.genes)), jnp.asarray(s.coef),
+                jnp.asarray(s.bounds.low), jnp.asarray(s.bounds.high))
+
+    def select(self, K123, k4, reachable=None) -> Assessment:
+        """Assesses local maps: ``K123`` (..., n, n, 3) holds K1, K2, K3 (the scorer picks the
+        ones it was trained on), ``k4`` (n, n) or (..., n, n) m, ``reachable`` bool or None."""
+        K123 = np.asarray(K123, dtype=np.float64)
+        if K123.ndim < 3 or K123.shape[-1] != 3:
+            raise ScorerFormatError(f"local maps must be (..., n, n, 3) of K1..K3, got {K123.shape}")
+        k4 = np.asarray(k4, dtype=np.float64)
+        reachable = np.ones(K123.shape[:-1], bool) if reachable is None else np.asarray(reachable, bool)
+        try:
+            np.broadcast_shapes(k4.shape, K123.shape[:-1], reachable.shape)
+        except ValueError as exc:
+            raise ScorerFormatError(f"k4 {k4.shape} / reachable {reachable.shape} do not fit "
+                                    f"maps {K123.shape[:-1]}") from exc
+        columns = [("k1", "k2", "k3").index(name) for name in self.features]
+        with jax.enable_x64(True):
+            out = _assess_jit(self._surface_arrays(), jnp.asarray(K123[..., columns]), jnp.asarray(k4),
+                              jnp.asarray(reachable), self.config.k, float(self.config.q_threshold),
+                              self.config.bounds_tolerance)
+            return Assessment(*(np.asarray(x) for x in out))
+
+    # --- files ---------------------------------------------------------------------------
+
+    def to_dict(self) -> dict:
+        return {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "features": list(self.features),
+            "k": self.config.k,
+            "k_unit": "1/m (K4 in m)",
+            "q_threshold": None if np.isinf(self.config.q_threshold) else self.config.q_threshold,
+            "bounds_tolerance": self.config.bounds_tolerance,
+            "surface": self.surface.to_dict(),
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        runs.atomic_write_json(path, self.to_dict())
+
+    @classmethod
+    def from_dict(cls, obj) -> "Scorer":
+        if not isinstance(obj, dict) or obj.get("format") != FORMAT_NAME:
+            raise ScorerFormatError(f"not a {FORMAT_NAME} file")
+        if obj.get("format_version") != FORMAT_VERSION:
+            raise ScorerFormatError(f"scorer format version {obj.get('format_version')!r} is not "
+                                    f"supported (this code reads version {FORMAT_VERSION})")
+        try:
+            threshold = obj.get("q_threshold")
+            config = ScorerConfig(
+                k=float(obj["k"]),
+                q_threshold=np.inf if threshold is None else float(threshold),
+                bounds_tolerance=float(obj.get("bounds_tolerance", 0.0)),
+            )
+            surface = DecisionSurface.from_dict(obj["surface"])
+            return cls(surface, config, tuple(str(f) for f in obj["features"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, ScorerFormatError):
+                raise
+            raise ScorerFormatError(f"malformed scorer: {type(exc).__name__}: {exc}") from exc
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Scorer":
+        path = Path(path)
+        try:
+            obj = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ScorerFormatError(f"{path}: not readable JSON ({exc})") from exc
+        try:
+            return cls.from_dict(obj)
+        except ScorerFormatError as exc:
+            raise ScorerFormatError(f"{path}: {exc}") from exc
+
+
+# --- local maps from a terrain -----------------------------------------------------------------
+
+
+def local_maps(z, cell: float, centers_rc, f, *, size: int = LOCAL_MAP):
+    """K1..K3 local maps (L, size, size, 3) around cells ``centers_rc`` (L, 2) = (row, col) of
+    grid ``z`` (m), with one foot-movement vector per map ``f`` (L, 3) (world frame, m), plus
+    K4 (size, size) m. Each window is cut with a one-cell margin from the edge-padded terrain,
+    so K1..K3 equal those of the full map (same padding as ``foothold.features``)."""
+    from foothold import features
+    from foothold.terrain import validate_cell, validate_heights
+
+    z = validate_heights(z)
+    cell = validate_cell(cell)
+    centers = np.asarray(centers_rc)
+    if centers.ndim != 2 or centers.shape[1] != 2 or not np.issubdtype(centers.dtype, np.integer):
+        raise ScorerFormatError(f"centers_rc must be (L, 2) integer (row, col), got {centers.shape}")
+    f = np.asarray(f, dtype=np.float32)
+    if f.shape != (len(centers), 3) or not np.isfinite(f).all() or (np.abs(f).sum(axis=1) == 0).any():
+        raise ScorerFormatError(f"f must be ({len(centers)}, 3) finite non-zero vectors, got {f.shape}")
+    if ((centers < 0) | (centers >= np.array(z.shape))).any():
+        raise ScorerFormatError("local map centres must lie on the terrain grid")
+    if size < 1 or size % 2 == 0:
+        raise ScorerFormatError(f"local map size must be odd and positive, got {size}")
+    half = size // 2 + 1  # window half-size with the one-cell margin
+    padded = np.pad(z, half, mode="edge")
+    windows = np.stack([padded[r: r + 2 * half + 1, c: c + 2 * half + 1] for r, c in centers])
+    maps = jax.vmap(features.feature_maps, in_axes=(0, None, 0))(jnp.asarray(windows), cell, jnp.asarray(f))
+    K = np.stack([np.asarray(m)[:, 1:-1, 1:-1] for m in maps], axis=-1)
+    k4 = np.asarray(features.k4_map((size, size), cell, (size // 2, size // 2)))
+    return K, k4
+
+
+# --- runs: `foothold fit` and `foothold score` --------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FitRunConfig:
+    data: str  # dataset run folder (foothold.dataset.load_samples)
+    features: tuple[str, ...] = ("k1", "k2", "k3")
+    evolve: Any = None  # foothold.evolve.EvolveConfig; None: its defaults
+    threshold_quantile: float = 0.9  # Q threshold = this quantile of the pf slippage means
+    k: float = K_DISTANCE
+
+
+def _evolve_config(config: FitRunConfig):
+    from foothold.evolve import EvolveConfig
+
+    return config.evolve if config.evolve is not None else EvolveConfig()
+
+
+def samples_matrix(samples, features: tuple[str, ...]):
+    """K (N, d) of the chosen features and slippage r (N,) of the samples with status ok."""
+    missing = [name for name in (*features, "slippage", "status") if name not in samples]
+    if missing:
+        raise ScorerFormatError(f"samples lack fields {missing}")
+    ok = np.asarray(samples["status"]) == 0
+    K = np.stack([np.asarray(samples[name], np.float64)[ok] for name in features], axis=1)
+    return K, np.asarray(samples["slippage"], np.float64)[ok]
+
+
+def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = True) -> Scorer:
+    """Fits a scorer on a dataset run and writes scorer.json, fit.json, pf.npz and Fig. 7."""
+    from foothold import dataset, evolve, plots
+
+    if not set(config.features) <= {"k1", "k2", "k3"} or not config.features:
+        raise ScorerFormatError(f"--features must be among k1, k2, k3, got {config.features}")
+    if not 0 < config.threshold_quantile <= 1:
+        raise ScorerFormatError(f"threshold_quantile must be in (0, 1], got {config.threshold_quantile}")
+    evolve_config = _evolve_config(config).validate()
+    samples = dataset.load_samples(config.data)
+    out = runs.prepare_run(out, config, kind="fit", resume=True)
+    K, r = samples_matrix(samples, config.features)
+    pf, bounds = evolve.prepare_pf(K, r, evolve_config)
+    surface = evolve.fit_pf(pf, bounds, evolve_config, checkpoint_dir=out / "checkpoints",
+                            progress=progress)
+    surface.metadata.update(n_samples=int(len(r)), data=str(config.data))
+    threshold = float(np.quantile(pf.mean, config.threshold_quantile))
+    scorer = Scorer(surface, ScorerConfig(k=config.k, q_threshold=threshold), tuple(config.features))
+    scorer.save(out / "scorer.json")
+    buf = io.BytesIO()
+    np.savez(buf, centers=pf.centers, mean=pf.mean, count=pf.count, index=pf.index,
+             **{f"edges_{j}": e for j, e in enumerate(pf.edges)})
+    runs.atomic_write_bytes(out / "pf.npz", buf.getvalue())
+    report = {"surface": surface.metadata, "q_threshold": threshold, "features": list(config.features)}
+    if "kind" in samples and "height" in samples:
+        report["primitive_ranking"] = primitive_ranking(scorer, samples)
+    runs.atomic_write_json(out / "fit.json", report)
+    plots.decision_surface_figure(surface, pf, out / "decision_surface.png")
+    return scorer
+
+
+def primitive_ranking(scorer: Scorer, samples, *, flat_k2: float = 1e-4) -> dict:
+    """Mean learned P over the ok samples of each primitive where the foot stood on the feature
+    (K2 > ``flat_k2`` m), and over flat samples (K2 <= flat_k2). The paper's result holds when
+    peaks and step edges score worse (higher P) than holes and flat cells (``holds``)."""
+    from foothold.terrain import PRIMITIVES
+
+    K, _ = samples_matrix(samples, ("k1", "k2", "k3"))
+    ok = np.asarray(samples["status"]) == 0
+    kind = np.asarray(samples["kind"])[ok]
+    columns = [("k1", "k2", "k3").index(name) for name in scorer.features]
+    p = scorer.surface.predict(K[:, columns])
+    on_feature = K[:, 1] > flat_k2
+    means = {}
+    for i, name in enumerate(PRIMITIVES):
+        sel = on_feature & (kind == i)
+        if sel.any():
+            means[name] = {"mean_p": float(p[sel].mean()), "n": int(sel.sum())}
+    if (~on_feature).any():
+        means["flat"] = {"mean_p": float(p[~on_feature].mean()), "n": int((~on_feature).sum())}
+    worse, better = ("peak", "step"), ("hole", "flat")
+    present = all(name in means for name in worse + better)
+    holds = present and min(means[w]["mean_p"] for w in worse) > max(means[b]["mean_p"] for b in better)
+    return {"mean_p": means, "worse": list(worse), "better": list(better), "holds": bool(holds)}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ScoreRunConfig:
+    terrain: str  # .npy terrain with its .json sidecar (foothold.terrain.load_terrain)
+    scorer: str  # scorer.json
+    f: tuple[float, float, float] = (-0.04, 0.0, 0.0)  # foot movement in stance, world frame, m
+    center: tuple[float, float] | None = None  # world xy (m) of the local map; None: terrain centre
+    leg: str = "LF"  # whose workspace excludes cells (foothold.robot.reachable_mask)
+    trunk_height: float | None = None  # m above the ground at the centre; None: robot.STAND_HEIGHT
+
+
+def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
+    """Q map of a whole terrain (K4 = 0) and the assessment of one leg's local map (Fig. 8)."""
+    from foothold import features, plots, robot
+    from foothold.terrain import load_terrain
+
+    scorer = Scorer.load(config.scorer)
+    terrain = load_terrain(config.terrain)
+    if config.leg not in robot.LEGS:
+        raise ScorerFormatError(f"unknown leg {config.leg!r}; expected one of {robot.LEGS}")
+    f = np.asarray(config.f, dtype=np.float64)
+    out = runs.prepare_run(out, config, kind="score")
+    full = features.feature_maps(terrain.z, terrain.cell, f)
+    K_full = np.stack([np.asarray(m) for m in full], axis=-1)
+    whole = scorer.select(K_full[None], np.zeros(terrain.z.shape))
+    runs.atomic_write_bytes(out / "q_map.npy", _npy_bytes(whole.q[0]))
+    runs.atomic_write_bytes(out / "verdict_map.npy", _npy_bytes(whole.verdict[0]))
+
+    ox, oy = terrain.origin
+    rows, cols = terrain.z.shape
+    cx, cy = config.center if config.center is not None else (ox + (cols - 1) * terrain.cell / 2,
+                                                              oy + (rows - 1) * terrain.cell / 2)
+    center_rc = np.array([[round((cy - oy) / terrain.cell), round((cx - ox) / terrain.cell)]])
+    if ((center_rc < 0) | (center_rc >= np.array(terrain.z.shape))).any():
+        raise ScorerFormatError(f"centre ({cx}, {cy}) lies off the terrain")
+    K, k4 = local_maps(terrain.z, terrain.cell, center_rc, f[None])
+    half = LOCAL_MAP // 2
+    r_idx = np.clip(center_rc[0, 0] + np.arange(-half, half + 1), 0, rows - 1)
+    c_idx = np.clip(center_rc[0, 1] + np.arange(-half, half + 1), 0, cols - 1)
+    heights = terrain.z[np.ix_(r_idx, c_idx)]
+    # Trunk placed so that the leg's nominal foothold falls on the map centre (level, yaw 0).
+    height = robot.STAND_HEIGHT if config.trunk_height is None else float(config.trunk_height)
+    nominal = robot.nominal_footholds(height)[robot.LEGS.index(config.leg)]
+    ground = float(terrain.z[center_rc[0, 0], center_rc[0, 1]])
+    trunk = np.array([cx - nominal[0], cy - nominal[1], ground + height])
+    xs = cx + (np.arange(LOCAL_MAP) - half) * terrain.cell
+    ys = cy + (np.arange(LOCAL_MAP) - half) * terrain.cell
+    points = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None], heights), axis=-1)
+    reachable = np.asarray(robot.reachable_mask(robot.LEGS.index(config.leg), trunk, 0.0, points))
+    local = scorer.select(K, k4, reachable[None])
+    result = {
+        "center_xy": [cx, cy], "center_rc": center_rc[0].tolist(), "leg": config.leg,
+        "best_rc": local.best_rc[0].tolist(), "best_q": float(local.best_q[0]), "found": bool(local.found[0]),
+        "best_xy": [float(xs[local.best_rc[0, 1]]), float(ys[local.best_rc[0, 0]])],
+        "verdict_counts": {name: int((local.verdict[0] == code).sum()) for name, code in EXCLUSION.items()},
+        "whole_map_verdict_counts": {name: int((whole.verdict == code).sum()) for name, code in EXCLUSION.items()},
+    }
+    runs.atomic_write_json(out / "local_map.json", result)
+    plots.local_map_assessment(heights, terrain.cell, local.q[0], local.verdict[0], local.best_rc[0],
+                               out / "local_map_assessment.png")
+    return local
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array))
+    return buf.getvalue()
