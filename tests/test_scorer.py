@@ -51,8 +51,9 @@ def test_exclusions_unreachable_weak_unknown(maps):
     K, k4 = maps
     K = K.copy()
     K[0, 0, 1] = 0.5  # K2 outside the learned bounds -> unknown
-    expected = _expected_p(K) + 8.0 * k4
-    threshold = float(np.median(expected))
+    p = _expected_p(K)
+    expected = p + 8.0 * k4
+    threshold = float(np.median(p))
     reachable = np.ones((N, N), bool)
     best = np.unravel_index(np.argmin(np.where(K[..., 1] <= 0.2, expected, np.inf)), (N, N))
     reachable[best] = False  # the best cell is out of the leg's workspace
@@ -60,7 +61,7 @@ def test_exclusions_unreachable_weak_unknown(maps):
     verdict = out.verdict[0]
     assert verdict[best] == EXCLUSION["unreachable"]
     assert verdict[0, 0] == EXCLUSION["unknown"]
-    weak = (expected > threshold) & reachable
+    weak = (p > threshold) & reachable
     weak[0, 0] = False
     assert np.all(verdict[weak] == EXCLUSION["weak"])
     admissible = verdict == EXCLUSION["ok"]

@@ -8,7 +8,10 @@ where P is the learned decision surface (``foothold.basis.DecisionSurface``, sli
 Cells are excluded when the leg cannot reach them (IK, a boolean mask from
 ``foothold.robot.reachable_mask``), when Q exceeds a threshold (weak support), or when their
 features lie outside the bounds seen in learning (unknown terrain). The foothold is the argmin
-of Q over the remaining cells. ``assess_local_maps`` is pure jnp, batched over any leading axes
+of Q over the remaining cells. The threshold applies to the support term P of Q (predicted
+slippage): k K4 alone reaches 8 * 0.05 = 0.4 at a map corner, more than the whole range of
+slippage means, so a threshold on Q itself would exclude the rim of every map by distance
+rather than by weak support. ``assess_local_maps`` is pure jnp, batched over any leading axes
 (legs, candidate maps), and runs in the caller's dtype, so a jitted gait may call it in float32;
 ``Scorer`` wraps it in float64 with input checks and JSON save/load.
 """
@@ -67,7 +70,7 @@ def assess_local_maps(surface: tuple, features, k4, reachable, *, k: float, q_th
     verdict = jnp.where(
         ~reachable, EXCLUSION["unreachable"],
         jnp.where(~(inside & finite), EXCLUSION["unknown"],
-                  jnp.where(q > q_threshold, EXCLUSION["weak"], EXCLUSION["ok"])),
+                  jnp.where(p > q_threshold, EXCLUSION["weak"], EXCLUSION["ok"])),
     ).astype(jnp.int8)
     q = jnp.where(finite, q, jnp.inf)
     candidates = jnp.where(verdict == EXCLUSION["ok"], q, jnp.inf).reshape(*batch, n_rows * n_cols)
@@ -86,7 +89,7 @@ def _assess_jit(surface, features, k4, reachable, k, q_threshold, tolerance):
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ScorerConfig:
     k: float = K_DISTANCE  # 1/m
-    q_threshold: float = np.inf  # Q above this: weak foothold, excluded
+    q_threshold: float = np.inf  # P (the support part of Q) above this: weak foothold, excluded
     bounds_tolerance: float = 0.0  # share of each feature's learned range allowed outside it
 
 
