@@ -17,7 +17,7 @@
     </default>
     <default class="foot">
       <geom type="sphere" size="0.008" contype="0" conaffinity="1" condim="3"
-            friction="0.6 0.005 0.0001" solref="0.005 1" solimp="0.95 0.99 0.001" rgba="0.8 0.3 0.2 1"/>
+            friction="1.0 0.005 0.0001" solref="0.005 1" solimp="0.95 0.99 0.001" rgba="0.8 0.3 0.2 1"/>
     </default>
   </default>
   <worldbody>

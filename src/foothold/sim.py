@@ -54,7 +54,7 @@ class SimConfig:
     """Physics settings of the trial scene (see docs/design/physics.md for the measurements)."""
 
     dt: float = 0.002  # s, SPEC §1
-    friction: float = 0.6  # sliding friction of foot on terrain
+    friction: float = 1.0  # rubber foot on wood or stone (0.6 and 0.8 measured: docs/design/physics.md)
     solref: tuple[float, float] = (0.005, 1.0)  # contact time constant (s), damping ratio
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     cone: str = "pyramidal"  # elliptic with impratio 10 was erratic on the prototype (SPEC §4)

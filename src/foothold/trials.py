@@ -93,8 +93,9 @@ class TrialConfig:
 
     def phase_steps(self) -> dict[str, int]:
         """Steps per phase, in order."""
-        durations = dict(settle=self.settle_s, lift_a=self.lift_s, move_b=self.move_s,
-                         hold_b=self.hold_s, lower_a=self.lower_s, reload=self.reload_s,
+        durations = dict(settle=self.settle_s, swing_b_up=self.lift_s, lower_b=self.lower_s,
+                         reload_b=self.reload_s, lift_a=self.lift_s, move_b=self.move_s,
+                         hold_b=self.hold_s, lower_a=self.lower_s, reload_a=self.reload_s,
                          lift_b=self.lift_s, move_a=self.move_s, hold_a=self.hold_s)
         return {k: max(1, int(round(v / self.dt))) for k, v in durations.items()}
 
@@ -226,7 +227,7 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     # trunk progress along d: -1/2 -> +1/2 in move_b, back to -1/2 in move_a
     progress = -0.5 + ramp("move_b") - ramp("move_a")  # (T,)
     lift_a = ramp("lift_a") - ramp("lower_a")
-    lift_b = ramp("lift_b")
+    lift_b = ramp("swing_b_up") - ramp("lower_b") + ramp("lift_b")
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])
     lift = np.where(in_a[None, :], lift_a[:, None], lift_b[:, None]) * config.lift  # (T, 6)
 
@@ -247,6 +248,9 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     qpos0 = np.concatenate([trunk[:, 0], np.tile([1.0, 0, 0, 0], (n, 1)), np.asarray(q0)], axis=1)
     disp = np.concatenate([config.step_length * d, np.zeros((n, 1))], axis=1)  # B's trunk move
     f = np.where(in_a[None, :, None], disp[:, None, :], -disp[:, None, :])
+    # loaded phase of B: from the end of its reload (after its own swing) to the end of hold B;
+    # of A: from the end of its reload to the end. Not from the touchdown itself: the servos
+    # still lag the swing there (3.9 mm median foot motion on flat ground after touchdown).
     marks = (start["lift_a"] - 1, start["lower_a"] - 1, start["lift_b"] - 1, n_steps - 1)
     return TrialPlan(ctrl=ctrl, qpos0=qpos0, reachable=np.asarray(ok).all(axis=1), marks=marks,
                      trunk_z=trunk_z, f=f)

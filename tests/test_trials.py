@@ -1,0 +1,178 @@
+"""Stance trials: contract shapes, f and K4, statuses, NaN isolation, input errors; slow physics
+acceptance (creep vs spread, terrain classes) and MJX against MuJoCo C."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from foothold import robot, trials
+from foothold.terrain import TerrainError
+
+FLAT_SLIPPAGE_MAX = 0.2  # slippage / |f| of feet on flat ground (prototype median 0.06)
+PARITY_SPEARMAN_MIN = 0.9
+PARITY_MEDIAN_DIFF_MAX = 0.2  # of the median slippage
+
+
+def _batch(variants, rng, offset=0.015):
+    n = len(variants)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    return trials.primitive_batch(variants, rng.uniform(-offset, offset, (n, 6, 2)),
+                                  np.stack([np.cos(angle), np.sin(angle)], axis=1))
+
+
+VARIANTS = [("hill", 0.0, 0), ("peak", 0.03, 0), ("hole", 0.03, 0), ("slope", 0.02, 90)]
+
+
+@pytest.fixture(scope="module")
+def small_batch():
+    return _batch(VARIANTS, np.random.default_rng(1))
+
+
+@pytest.fixture(scope="module")
+def c_result(small_batch):
+    return trials.run_trials(small_batch, trials.TrialConfig(backend="c"))
+
+
+def test_result_contract(small_batch, c_result):
+    r, n = c_result, len(VARIANTS)
+    assert r.p_start.shape == r.p_end.shape == r.f.shape == (n, 6, 3)
+    assert r.slippage.shape == (n, 6) and r.features.shape == (n, 6, 4)
+    assert r.status.shape == (n, 6) and r.status.dtype == np.int8
+    config = trials.TrialConfig()
+    assert r.steps_simulated == n * sum(config.phase_steps().values())
+    np.testing.assert_allclose(
+        r.slippage, np.linalg.norm(r.p_end - r.p_start, axis=-1) / np.linalg.norm(r.f, axis=-1),
+        rtol=1e-5)
+    # K4 = distance from the nominal foothold, m
+    np.testing.assert_allclose(
+        r.features[..., 3], np.linalg.norm(small_batch.footholds - robot.NOMINAL_XY, axis=-1), atol=1e-6)
+    # on flat ground the feet start their loaded phase on their footholds (on a peak's flank
+    # they may already have slid off while the robot settled: that is physics, not error)
+    np.testing.assert_allclose(r.p_start[0, :, :2], small_batch.footholds[0], atol=0.003)
+
+
+def test_f_is_minus_the_trunk_displacement(small_batch, c_result):
+    d = np.concatenate([small_batch.direction, np.zeros((len(VARIANTS), 1))], axis=1)
+    step = trials.TrialConfig().step_length
+    for leg in range(6):
+        # tripod B carries the trunk forward (f = -s d), tripod A carries it back (f = +s d)
+        sign = 1.0 if leg in robot.TRIPODS[0] else -1.0
+        np.testing.assert_allclose(c_result.f[:, leg], sign * step * d, atol=1e-12)
+
+
+def test_flat_ground_hardly_slips(c_result):
+    flat = c_result.slippage[0]  # the 0 cm hill is flat
+    assert np.all(c_result.status[0] == trials.STATUS["ok"])
+    assert np.all(flat < FLAT_SLIPPAGE_MAX)
+    assert np.all(c_result.features[0, :, :2] == 0)  # K1 = K2 = 0
+    np.testing.assert_allclose(c_result.features[0, :, 2], np.pi / 2, atol=1e-5)
+
+
+def test_nan_world_is_flagged_and_isolated(small_batch, c_result):
+    qvel = np.zeros((len(VARIANTS), 24))
+    qvel[2, 0] = np.nan
+    r = trials.run_trials(small_batch, trials.TrialConfig(backend="c"), initial_qvel=qvel)
+    assert np.all(r.status[2] == trials.STATUS["nonfinite"])
+    keep = [0, 1, 3]
+    np.testing.assert_array_equal(r.p_end[keep], c_result.p_end[keep])
+    np.testing.assert_array_equal(r.status[keep], c_result.status[keep])
+
+
+def test_nan_world_is_flagged_and_isolated_mjx(small_batch):
+    sub = trials.TrialBatch(*(np.asarray(x)[:2] for x in small_batch))
+    qvel = np.zeros((2, 24))
+    qvel[1, 2] = np.inf
+    config = trials.TrialConfig(backend="mjx")
+    r = trials.run_trials(sub, config, initial_qvel=qvel)
+    assert np.all(r.status[1] == trials.STATUS["nonfinite"])
+    assert np.all(r.status[0] == trials.STATUS["ok"]) and np.all(np.isfinite(r.p_end[0]))
+    assert np.all(r.slippage[0] < FLAT_SLIPPAGE_MAX)
+
+
+def test_unreachable_and_fell_statuses(rng):
+    flat = trials.primitive_batch([("hill", 0.0, 0)] * 2, np.zeros((2, 6, 2)), [[1.0, 0.0]] * 2)
+    far = flat.footholds.copy()
+    far[0, robot.LM] += [0.12, 0.0]  # 53 deg ahead of the middle leg: beyond the coxa range
+    r = trials.run_trials(flat._replace(footholds=far), trials.TrialConfig(backend="c"))
+    assert r.status[0, robot.LM] == trials.STATUS["unreachable"]
+    assert np.all(r.status[1] == trials.STATUS["ok"])
+    # a robot asked to stand 3.5 cm lower than it can hold (trunk resting on its feet's reach)
+    # is reported as fallen when the drop threshold is tighter than its servo sag
+    tight = trials.TrialConfig(backend="c", fell_drop=0.0005)
+    r = trials.run_trials(flat, tight)
+    assert np.all(r.status == trials.STATUS["fell"])
+
+
+def test_bad_input_raises_before_simulating(small_batch):
+    with pytest.raises(trials.TrialError, match="heights must be"):
+        trials.run_trials(small_batch._replace(heights=small_batch.heights[:, :10]))
+    with pytest.raises(trials.TrialError, match="unit"):
+        trials.run_trials(small_batch._replace(direction=small_batch.direction * 2))
+    with pytest.raises(trials.TrialError, match="footholds must lie"):
+        trials.run_trials(small_batch._replace(footholds=small_batch.footholds + 0.2))
+    with pytest.raises(TerrainError):
+        trials.run_trials(small_batch._replace(heights=small_batch.heights + 0.08))
+    with pytest.raises(trials.TrialError):
+        trials.run_trials(small_batch, initial_qvel=np.zeros((1, 24)))
+    with pytest.raises(trials.TrialError):
+        trials.TrialConfig(step_length=-0.01)
+    with pytest.raises(trials.TrialError):
+        trials.TrialConfig(backend="ode")
+    with pytest.raises(trials.TrialError, match="offsets"):
+        trials.primitive_batch(VARIANTS, np.zeros((2, 6, 2)), np.zeros((4, 2)))
+
+
+def test_primitive_batch_places_six_copies():
+    from foothold.terrain import primitive
+
+    b = trials.primitive_batch([("peak", 0.04, 0)], np.zeros((1, 6, 2)), [[1.0, 0.0]])
+    rc = trials.world_xy_to_rc(robot.NOMINAL_XY)
+    np.testing.assert_allclose(b.heights[0][rc[:, 0], rc[:, 1]], 0.04)
+    assert b.heights[0].sum() == pytest.approx(6 * primitive("peak", 0.04, 0).sum(), rel=1e-5)
+
+
+# --- physics acceptance (slow) -------------------------------------------------------------
+
+@pytest.mark.slow
+def test_creep_is_small_against_the_spread_of_slippage():
+    """(a) no-motion creep median x 5 <= p90 - p10 of slip under motion, (b) peaks/edges slip
+    more than holes and flat cells (benchmarks/trial_acceptance.py reports the full numbers)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from trial_acceptance import classify, sweep_sample
+
+    variants, batch = sweep_sample(140, seed=1)
+    config = trials.TrialConfig(backend="c")
+    moving = trials.run_trials(batch, config)
+    still = trials.run_trials(batch, dataclasses.replace(config, step_length=0.0))
+    ok = (moving.status == 0) & (still.status == 0)
+    slip_mm = np.linalg.norm(moving.p_end - moving.p_start, axis=-1)[ok] * 1e3
+    creep_mm = np.linalg.norm(still.p_end - still.p_start, axis=-1)[ok] * 1e3
+    p10, p90 = np.percentile(slip_mm, [10, 90])
+    assert p90 - p10 >= 5 * np.median(creep_mm)
+    cls = classify(variants, moving)
+    p90_of = {c: np.percentile(moving.slippage[(cls == c) & ok], 90) for c in ("flat", "hole", "peak/edge")}
+    assert p90_of["peak/edge"] > p90_of["hole"] > p90_of["flat"]
+
+
+@pytest.mark.slow
+def test_mjx_agrees_with_mujoco_c():
+    from scipy.stats import spearmanr
+
+    rng = np.random.default_rng(7)
+    grid = [(k, h, a) for k in ("step", "slope", "hole", "peak", "ridge", "groove", "hill")
+            for h in (0.02, 0.04) for a in (0, 45, 90, 135, 180, 225, 270, 315)]
+    variants = [grid[i] for i in rng.permutation(len(grid))[:64]]
+    batch = _batch(variants, rng, offset=0.02)
+    c = trials.run_trials(batch, trials.TrialConfig(backend="c"))
+    mjx = trials.run_trials(batch, trials.TrialConfig(backend="mjx"))
+    ok = (c.status == 0) & (mjx.status == 0)
+    assert ok.sum() >= 0.8 * ok.size
+    a, b = c.slippage[ok], mjx.slippage[ok]
+    assert spearmanr(a, b).statistic >= PARITY_SPEARMAN_MIN
+    assert np.median(np.abs(a - b)) <= PARITY_MEDIAN_DIFF_MAX * np.median(a)
