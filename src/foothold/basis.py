@@ -122,14 +122,14 @@ def design_matrix_grid(genes: Genes, levels):
     evaluated on L values per feature and V is an outer product: no gather, few transcendentals.
     Cells without a pf point get weight 0 in the fit (see ``foothold.evolve.FitData``).
     """
-    f = factor(genes.kind[:, :, None], genes.a[:, :, None], genes.b[:, :, None], levels[None])  # (m, d, L)
-    f = jnp.concatenate([jnp.ones_like(f[:1]), f], axis=0)  # constant first
-    d = levels.shape[0]
-    V = f[:, 0]
-    for j in range(1, d):
-        V = V[:, :, None] * f[:, j][:, None, :]
-        V = V.reshape(V.shape[0], -1)
-    return V.T
+    f = factor(genes.kind[None], genes.a[None], genes.b[None], levels.T[:, None, :])  # (L, m, d)
+    f = jnp.concatenate([jnp.ones_like(f[:, :1]), f], axis=1)  # constant first: (L, m + 1, d)
+    # Built with the gene axis minor, as the Gram product wants it: a transposed V costs
+    # XLA:CPU a threefold slower product.
+    V = f[:, :, 0]
+    for j in range(1, levels.shape[0]):
+        V = (V[:, None, :] * f[None, :, :, j]).reshape(-1, f.shape[1])
+    return V
 
 
 class GramSolution(NamedTuple):
@@ -140,14 +140,17 @@ class GramSolution(NamedTuple):
 
 
 def gram_system(V, r, weight):
-    """G = V^T W V (7) and h = V^T W r for row weights ``weight`` >= 0, with non-finite rows of
-    used points replaced by 0 (reported through ``ok``) so that inf/NaN never reach LAPACK."""
-    used = weight > 0
-    ok = jnp.all(jnp.isfinite(V) | ~used[:, None]) & jnp.all(jnp.isfinite(r) | ~used)
-    w = jnp.where(used, weight, 0.0)
-    V0 = jnp.where(jnp.isfinite(V) & used[:, None], V, 0.0)
-    Vw = V0 * w[:, None]
-    return Vw.T @ V0, Vw.T @ jnp.where(used & jnp.isfinite(r), r, 0.0), ok
+    """G = V^T W V (7) and h = V^T W r for row weights ``weight`` >= 0 (0 drops a row).
+
+    No per-element masking of V: on XLA:CPU a select in front of the product triples its cost.
+    Any inf/NaN in V or r (even in a row of weight 0) makes G or h non-finite, which
+    ``solve_normal_equations`` detects and replaces before LAPACK, returning ``ok = False``;
+    ``least_squares`` drops such rows on the host first.
+    """
+    Vw = V * weight[:, None]
+    G = jnp.einsum("ni,nk->ik", Vw, V)
+    h = jnp.sum(V * (weight * r)[:, None], axis=0)
+    return G, h, jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(h))
 
 
 def solve_normal_equations(G, h, active=None, *, max_condition: float = DEFAULT_MAX_CONDITION,
@@ -191,7 +194,7 @@ def solve_gram(V, r, weight, active=None, *, max_condition: float = DEFAULT_MAX_
 
     ``weight`` (N,) >= 0 (0 drops a row: held-out points, padding). ``active`` (m + 1,) bool
     masks columns out (their coefficient is 0). Jittable and vmappable; run it in float64.
-    Non-finite values are replaced before any LAPACK call and reported through ``ok``.
+    Non-finite values never reach LAPACK: they make ``ok`` False and the coefficients 0.
     """
     G, h, ok = gram_system(V, r, weight)
     return solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok)

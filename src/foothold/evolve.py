@@ -137,13 +137,12 @@ def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -
     """Coefficients by Gram least squares on the training cells, then errors. Genes past
     ``n_active`` are masked out, so every m runs on one compiled shape."""
     V = basis.design_matrix_grid(genes, data.levels)
-    # Materialise V once: fused into its three consumers XLA would recompute it per use.
-    V = jax.lax.optimization_barrier(V)
     active = jnp.arange(V.shape[1]) <= n_active  # column 0 is the constant
     G, h, ok = basis.gram_system(V, data.r, data.train)
     sol = basis.solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok)
     used = (data.train + data.heldout) > 0
-    err = jnp.where(used, V @ sol.coef - data.r, 0.0)
+    # elementwise product + sum: XLA:CPU runs a batched matrix-vector product far slower
+    err = jnp.where(used, jnp.sum(V * sol.coef[None, :], axis=1) - data.r, 0.0)
     ok = sol.ok & jnp.all(jnp.isfinite(err))
     l1 = jnp.abs(err)
     return GenomeErrors(
