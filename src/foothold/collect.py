@@ -84,8 +84,9 @@ _EIGHT_DIRECTIONS = tuple(45.0 * i for i in range(8))
 PRESETS: dict[str, SweepConfig] = {
     # CI: 16 variants x 2 directions x 1 = 32 trials in 2 shards of 16 (one batch shape).
     "quick": SweepConfig(n_variants=16, directions_deg=(0.0, 180.0), repeats=1, shard_trials=16),
-    # Paper scale: 280 x 4 x 5 = 5,600 trials = 33,600 foot samples in 10 shards.
-    "paper": SweepConfig(),
+    # Paper scale: 280 x 4 x 5 = 5,600 trials = 33,600 foot samples in 4 shards of 1,400
+    # (big enough batches for a GPU, about 45 s each with MuJoCo C on 2 cores).
+    "paper": SweepConfig(shard_trials=1400),
     # GPU: 280 x 8 x 16 = 35,840 trials = 215,040 samples in 8 batches of 4,480 worlds.
     "gpu": SweepConfig(directions_deg=_EIGHT_DIRECTIONS, repeats=16, shard_trials=4480),
 }
@@ -192,6 +193,29 @@ def resolve_backend(config: SweepConfig, backend: str = "auto") -> SweepConfig:
 
 RunBatch = Callable[[Any, Any], Any]  # (TrialBatch, TrialConfig) -> TrialResult
 
+_DETERMINISTIC_XLA_FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def request_deterministic_xla() -> bool:
+    """Asks XLA for deterministic GPU kernels; returns whether the request is in effect.
+
+    XLA's GPU scatter and reduction kernels use atomics whose order varies from run to run, and
+    the stance trials amplify that: two MJX runs of the quick preset on one H100 differed by up
+    to 5 cm in foot positions and 1.17 in slippage; with this flag their shards were byte-identical.
+    The flag is read when JAX creates its GPU backend, so it must be set before any JAX
+    computation in the process; if a backend exists already without it, this returns False
+    (recorded in the manifest). CPU and MuJoCo C results do not depend on it.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_deterministic_ops" in flags:
+        return _DETERMINISTIC_XLA_FLAG in flags.split()
+    from jax._src import xla_bridge  # private, but the only way to know whether it is too late
+
+    if getattr(xla_bridge, "_backends", None):
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {_DETERMINISTIC_XLA_FLAG}".strip()
+    return True
+
 
 def _new_manifest(config: SweepConfig) -> dict[str, Any]:
     meta = runs.run_metadata()
@@ -256,12 +280,14 @@ def collect_primitives(
         raise SweepConfigError(f"config must be a SweepConfig or a preset name, got {type(config).__name__}")
     if max_shards is not None and max_shards < 0:
         raise SweepConfigError(f"max_shards must be >= 0, got {max_shards}")
+    deterministic_xla = request_deterministic_xla()  # before resolve_backend starts JAX
     config = resolve_backend(config, backend)
     plan = plan_sweep(config)  # host-side, before any compilation
     out = runs.prepare_run(out, config, kind="sweep", resume=resume)
     run_batch = run_batch or trials.run_trials
 
     manifest = _new_manifest(config)
+    manifest["xla_gpu_deterministic_ops"] = deterministic_xla
     manifest_path = out / dataset.MANIFEST_NAME
     if resume and manifest_path.exists():
         old = dataset.read_manifest(out)
