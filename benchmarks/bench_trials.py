@@ -78,7 +78,8 @@ def bench(backend: str, n_trials: int) -> dict:
     return {
         "backend": backend, "device": device_name(backend), "batch": n_trials,
         "steps_per_trial": steps, "dt": config.dt,
-        "compile_s": (first_s - run_s) + (build_s if backend == "c" else 0.0),
+        # MuJoCo C compiles nothing at run time: its "compile" is the model build
+        "compile_s": build_s if backend == "c" else first_s - run_s, "first_call_s": first_s,
         "run_s": run_s, "plan_s": plan_s, "trial_s": trial_s,
         "env_steps_per_s": env_steps / run_s, "trials_per_s": n_trials / run_s,
         "trials_per_s_end_to_end": n_trials / trial_s,

@@ -99,8 +99,8 @@ def test_unreachable_and_fell_statuses(rng):
     r = trials.run_trials(flat._replace(footholds=far), trials.TrialConfig(backend="c"))
     assert r.status[0, robot.LM] == trials.STATUS["unreachable"]
     assert np.all(r.status[1] == trials.STATUS["ok"])
-    # a robot asked to stand 3.5 cm lower than it can hold (trunk resting on its feet's reach)
-    # is reported as fallen when the drop threshold is tighter than its servo sag
+    # servo compliance lets the trunk sag a few mm over its loaded feet: with a drop threshold
+    # tighter than that sag every trial counts as fallen
     tight = trials.TrialConfig(backend="c", fell_drop=0.0005)
     r = trials.run_trials(flat, tight)
     assert np.all(r.status == trials.STATUS["fell"])

@@ -22,9 +22,10 @@ are rate-limited to 4.29 rad/s (``robot.rate_limit``); the same (B, T, 18) targe
 every backend. With ``step_length = 0`` the same protocol measures the no-motion creep
 |p_end - p_start| (slippage is then undefined: NaN).
 
-Status per foot: ok, nonfinite (the world's state blew up: all six feet), fell (trunk centre
-more than ``fell_drop`` below its commanded height or tilted beyond ``fell_tilt_deg``: all six
-feet), unreachable (the IK flag of that foot failed at some step).
+Status per foot: ok, nonfinite (the world's state blew up: all six feet), fell (at the end of a
+loaded phase the trunk centre stands more than ``fell_drop`` lower over its loaded feet than
+commanded, or it tilted beyond ``fell_tilt_deg`` at any step: all six feet), unreachable (the IK
+flag of that foot failed at some step).
 
 Primitive worlds (§4.1, 2nd strategy): a fixed flat world grid (``WORLD_SHAPE``, 5 mm cells) with
 six copies of one primitive variant centred under the six nominal footholds; foot i stands at its
@@ -63,7 +64,7 @@ class TrialConfig:
     hold_s: float = 0.05
     lower_s: float = 0.1
     reload_s: float = 0.1
-    fell_drop: float = 0.03  # m
+    fell_drop: float = 0.03  # m, trunk this much below ``height`` over its loaded feet: fell
     fell_tilt_deg: float = 30.0
     friction: float = sim.SimConfig.friction
     solref: tuple[float, float] = sim.SimConfig.solref
@@ -294,7 +295,13 @@ def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
         slippage = np.where(f_norm > 0, disp / f_norm, np.nan)
 
     finite = rec.finite & np.all(np.isfinite(rec.feet), axis=(1, 2, 3))
-    dropped = rec.min_trunk_z < plan.trunk_z - config.fell_drop
+    # trunk height over its loaded feet at the end of each loaded phase: feet sliding down a
+    # 4 cm bump take the trunk down with them, which is slippage, not a fall
+    tripod_b, tripod_a = (list(t) for t in robot.TRIPODS[::-1])
+    over_feet = np.minimum(
+        rec.trunk_pos[:, 1, 2] - rec.feet[:, 1, tripod_b, 2].mean(axis=1),
+        rec.trunk_pos[:, 3, 2] - rec.feet[:, 3, tripod_a, 2].mean(axis=1)) + robot.FOOT_RADIUS
+    dropped = ~(over_feet >= config.height - config.fell_drop)
     tipped = rec.min_upright < np.cos(np.radians(config.fell_tilt_deg))
     status = np.full((n, 6), STATUS["ok"], np.int8)
     status[~plan.reachable] = STATUS["unreachable"]
