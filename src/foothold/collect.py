@@ -304,11 +304,13 @@ def collect_primitives(
     from tqdm.auto import tqdm
 
     already = sum(int(r["n_valid"]) for r in manifest["shards"])
+    grid = terrain.primitive_grid()
+    nonfinite_code = str(trials.STATUS["nonfinite"])
     with tqdm(total=config.n_trials, initial=already, unit="trial", desc="primitive sweep",
               disable=not progress, dynamic_ncols=True) as bar:
         for index in todo:
             rows, valid = shard_rows(config.n_trials, config.shard_trials, index)
-            variants = [terrain.primitive_grid()[v] for v in plan.variant[rows]]
+            variants = [grid[v] for v in plan.variant[rows]]
             batch = trials.primitive_batch(variants, plan.offset[rows], plan.direction[rows])
             tic = time.perf_counter()
             result = run_batch(batch, config.trial)
@@ -322,7 +324,7 @@ def collect_primitives(
             dataset.write_manifest(out, manifest)
             bar.update(record.n_valid)
             bar.set_postfix(shard=f"{len(manifest['shards'])}/{config.n_shards}",
-                            nonfinite=manifest["counts"]["nonfinite_samples"])
+                            nonfinite=manifest["counts"]["status"].get(nonfinite_code, 0))
 
     manifest["counts"] = dataset.summarise_counts(manifest["shards"])
     manifest["complete"] = len(manifest["shards"]) == config.n_shards
