@@ -231,3 +231,18 @@ def test_mjx_sweep_is_deterministic_and_close_to_c(clean_tiny, tmp_path):
     both = (mjx["status"] == 0) & (c["status"] == 0)
     assert both.sum() >= 20
     assert spearmanr(mjx["slippage"][both], c["slippage"][both]).statistic >= 0.7
+
+
+def test_deterministic_xla_request(monkeypatch):
+    import os
+
+    import jax.numpy as jnp
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")
+    assert collect.request_deterministic_xla()
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=false")
+    assert not collect.request_deterministic_xla()  # an explicit choice is kept
+    monkeypatch.setenv("XLA_FLAGS", "")
+    jnp.zeros(1).block_until_ready()  # a JAX backend exists now: too late for the flag
+    assert not collect.request_deterministic_xla()
+    assert os.environ["XLA_FLAGS"] == ""
