@@ -205,6 +205,40 @@ def _cmd_score(args: argparse.Namespace) -> int:
 # --- run (the whole pipeline) -------------------------------------------------------------
 
 
+@_group
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "run", help="the whole method end to end: terrain maps, primitive sweep, fit, scoring",
+        description="Terrain K1-K3 maps -> primitive stance-trial sweep -> EA fit of the decision "
+                    "surface -> foothold scoring of the rough terrain; one run folder per stage "
+                    "under --out and a summary.json.")
+    parser.add_argument("--preset", choices=("quick", "paper", "gpu"), default="quick",
+                        help="quick: ~2 min on a 2-core CPU; paper: 5,600 trials; gpu: 35,840 trials")
+    parser.add_argument("--out", default="runs/quick", help="run folder (default runs/quick)")
+    parser.add_argument("--backend", choices=("auto", "c", "mjx", "warp"), default="auto",
+                        help="trial backend: auto = MuJoCo C on CPU, MJX on a GPU")
+    parser.add_argument("--features", default="k1,k2,k3",
+                        help="features of the decision surface: k1,k2 or k1,k2,k3")
+    parser.add_argument("--terrain", default=None, help="terrain PATH.npy to score (default: checked-in mock-up)")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    parser.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+
+    from foothold import pipeline
+
+    config = pipeline.preset(args.preset)
+    changes = {"backend": args.backend, "features": tuple(s.strip() for s in args.features.split(","))}
+    if args.terrain is not None:
+        changes["terrain"] = args.terrain
+    summary = pipeline.run_pipeline(dataclasses.replace(config, **changes), args.out, resume=args.resume)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="foothold",

@@ -1,0 +1,123 @@
+"""The whole method end to end (paper §4): data -> learning -> regular operation.
+
+``foothold run --preset quick`` is the README's first command: it
+
+1. draws the checked-in rough-terrain mock-up and its K1..K3 maps (paper §3.2, §5),
+2. runs a primitive sweep of stance trials (paper §4.1, second strategy) into ``sweep/``,
+3. fits the decision surface P by the EA over the polynomial basis with float64 Gram least
+   squares (paper §4.2) into ``fit/`` (``scorer.json``, Fig. 7),
+4. scores the rough terrain with Q = P + k K4 and assesses one leg's 15 x 15 local map
+   (paper §4.3, Fig. 8) into ``score/``,
+
+and writes ``summary.json`` with the numbers a reader checks first. Each stage is its own run
+folder with config, versions, device and git revision, so stages can be rerun alone with the
+``foothold terrain/collect/fit/score`` commands. Presets are config instances in one registry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from foothold import runs
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_TERRAIN = REPO_ROOT / "terrains" / "rough_default.npy"
+
+
+class PipelineError(ValueError):
+    """The pipeline cannot run as configured (unknown preset, missing terrain, ...)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PipelineConfig:
+    sweep: str = "quick"  # foothold.collect.PRESETS name
+    features: tuple[str, ...] = ("k1", "k2", "k3")
+    evolve: Any = None  # foothold.evolve.EvolveConfig; None: its defaults
+    terrain: str = str(DEFAULT_TERRAIN)
+    backend: str = "auto"  # trial backend: auto (MuJoCo C on CPU, MJX on GPU), c, mjx, warp
+    f: tuple[float, float, float] = (-0.04, 0.0, 0.0)  # stance foot movement for the maps, m
+
+
+def _presets() -> dict[str, PipelineConfig]:
+    from foothold.evolve import EvolveConfig
+
+    return {
+        # A couple of minutes on a 2-core CPU: 32 trials, a small EA.
+        "quick": PipelineConfig(
+            sweep="quick",
+            evolve=EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6),
+                                refine_steps=100, bins=8, min_count=2),
+        ),
+        # The paper's scale: 5,600 trials, population 256, m chosen among 4..12.
+        "paper": PipelineConfig(sweep="paper", evolve=EvolveConfig()),
+        "gpu": PipelineConfig(sweep="gpu", evolve=EvolveConfig()),
+    }
+
+
+PRESET_NAMES = ("quick", "paper", "gpu")
+
+
+def preset(name: str) -> PipelineConfig:
+    presets = _presets()
+    if name not in presets:
+        raise PipelineError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+    return presets[name]
+
+
+def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False,
+                 progress: bool = True) -> dict[str, Any]:
+    """Runs every stage into ``out``/{terrain,sweep,fit,score}; returns the summary."""
+    from foothold import collect, plots, scorer
+    from foothold.terrain import load_terrain
+
+    config = preset(config) if isinstance(config, str) else config
+    if not Path(config.terrain).exists():
+        raise PipelineError(f"terrain {config.terrain} not found")
+    terrain = load_terrain(config.terrain)  # validates before anything compiles
+    root = runs.prepare_run(out, config, kind="pipeline", resume=True)
+    timings: dict[str, float] = {}
+
+    def stage(name):
+        def wrap(fn):
+            tic = time.perf_counter()
+            value = fn()
+            timings[name] = round(time.perf_counter() - tic, 2)
+            if progress:
+                print(f"[foothold] {name}: done in {timings[name]:.1f} s", flush=True)
+            return value
+        return wrap
+
+    terrain_dir = root / "terrain"
+    stage("terrain")(lambda: (runs.prepare_run(terrain_dir, {"terrain": config.terrain, "f": config.f},
+                                               kind="terrain", resume=True),
+                              plots.terrain_report(terrain, terrain_dir, config.f)))
+    sweep_dir = stage("sweep")(lambda: collect.collect_primitives(
+        config.sweep, root / "sweep", resume=resume or (root / "sweep" / "config.json").exists(),
+        backend=config.backend, progress=progress))
+    fit_config = scorer.FitRunConfig(data=str(sweep_dir), features=config.features, evolve=config.evolve)
+    stage("fit")(lambda: scorer.fit_run(fit_config, root / "fit", progress=progress))
+    score_config = scorer.ScoreRunConfig(terrain=config.terrain, scorer=str(root / "fit" / "scorer.json"),
+                                         f=config.f)
+    stage("score")(lambda: scorer.score_run(score_config, root / "score"))
+
+    fit = json.loads((root / "fit" / "fit.json").read_text())
+    manifest = json.loads((sweep_dir / "manifest.json").read_text())
+    local = json.loads((root / "score" / "local_map.json").read_text())
+    summary = {
+        "preset_sweep": config.sweep,
+        "trials": manifest.get("n_trials"),
+        "sample_counts": manifest.get("counts"),
+        "backend": manifest.get("backend"),
+        "fit": {k: fit["surface"].get(k) for k in ("strategy", "n_genes", "train_mae", "heldout_mae",
+                                                    "n_pf_points")},
+        "primitive_ranking_holds": fit.get("primitive_ranking", {}).get("holds"),
+        "local_map": {k: local.get(k) for k in ("leg", "best_xy", "best_q", "verdict_counts")},
+        "seconds": timings,
+        "figures": sorted(str(p.relative_to(root)) for p in root.rglob("*.png")),
+    }
+    runs.atomic_write_json(root / "summary.json", summary)
+    return summary

@@ -1,0 +1,39 @@
+"""End to end: `foothold run --preset quick` produces every stage's outputs and a summary."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from foothold import cli, pipeline
+
+
+def test_quick_pipeline_end_to_end(tmp_path):
+    out = tmp_path / "quick"
+    assert cli.main(["run", "--preset", "quick", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["trials"] == 32
+    assert summary["sample_counts"]["samples"] == 6 * 32
+    for stage in ("terrain", "sweep", "fit", "score"):
+        meta = json.loads((out / stage / "meta.json").read_text())
+        assert meta["versions"]["mujoco"] and meta["device"]["jax_backend"] == "cpu"
+    for fig in ("terrain/terrain.png", "terrain/features.png", "sweep/slippage_k1_k2.png",
+                "fit/decision_surface.png", "score/local_map_assessment.png"):
+        assert (out / fig).stat().st_size > 10_000, fig
+    # The fit is a real fit: finite errors well below the spread of the data it was fitted on.
+    pf = np.load(out / "fit" / "pf.npz")
+    assert np.isfinite(summary["fit"]["heldout_mae"])
+    assert summary["fit"]["train_mae"] < np.abs(pf["mean"] - pf["mean"].mean()).mean()
+    q_map = np.load(out / "score" / "q_map.npy")
+    assert q_map.shape == (321, 321)
+
+
+def test_pipeline_rejects_bad_input_before_work(tmp_path):
+    with pytest.raises(pipeline.PipelineError, match="unknown preset"):
+        pipeline.preset("huge")
+    with pytest.raises(pipeline.PipelineError, match="not found"):
+        pipeline.run_pipeline(pipeline.PipelineConfig(terrain=str(tmp_path / "none.npy")), str(tmp_path / "o"))
+    assert not (tmp_path / "o").exists()
+    assert cli.main(["run", "--out", str(tmp_path / "o2"), "--terrain", str(tmp_path / "none.npy")]) == 2
