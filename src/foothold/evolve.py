@@ -498,7 +498,8 @@ def fit_pf(
     refined = None
     if config.refine_steps > 0:
         tuned = _candidate(refine(chosen.genes, data, config), data, chosen.n_genes, config)
-        refined = {"train_mae": tuned.train_mae, "heldout_mae": tuned.heldout_mae,
+        refined = {"before": {"train_mae": chosen.train_mae, "heldout_mae": chosen.heldout_mae},
+                   "after": {"train_mae": tuned.train_mae, "heldout_mae": tuned.heldout_mae},
                    "kept": bool(tuned.heldout_mae < chosen.heldout_mae)}
         if refined["kept"]:
             chosen = tuned

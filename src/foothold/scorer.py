@@ -111,9 +111,14 @@ class Scorer:
             raise ScorerFormatError(f"k must be finite and >= 0, got {self.config.k}")
 
     def _surface_arrays(self):
-        s = self.surface
-        return (Genes(*(jnp.asarray(x) for x in s.genes)), jnp.asarray(s.coef),
-                jnp.asarray(s.bounds.low), jnp.asarray(s.bounds.high))
+        """float64 device copies of the surface, made once (call inside enable_x64)."""
+        cached = self.__dict__.get("_arrays")
+        if cached is None:
+            s = self.surface
+            cached = (Genes(*(jnp.asarray(x) for x in s.genes)), jnp.asarray(s.coef),
+                      jnp.asarray(s.bounds.low), jnp.asarray(s.bounds.high))
+            object.__setattr__(self, "_arrays", cached)
+        return cached
 
     def select(self, K123, k4, reachable=None) -> Assessment:
         """Assesses local maps: ``K123`` (..., n, n, 3) holds K1, K2, K3 (the scorer picks the
