@@ -149,9 +149,23 @@ def test_fit_small_problem_end_to_end(small_problem):
     np.testing.assert_allclose(again.predict(K_test), pred, rtol=1e-12)
 
 
+def test_count_weights_normalised_and_used(small_problem):
+    _, _, pf, bounds, uniform = small_problem
+    weighted = evolve.make_fit_data(pf, bounds, holdout=0.2, seed=0, cell_weights="count")
+    used = (uniform.train + uniform.heldout) > 0
+    total = weighted.train + weighted.heldout
+    assert total[used].mean() == pytest.approx(1.0)
+    np.testing.assert_array_equal(weighted.train > 0, uniform.train > 0)  # same split
+    cells = np.ravel_multi_index(pf.index.T, (uniform.levels.shape[1],) * len(pf.edges))
+    np.testing.assert_allclose(total[cells], pf.count / pf.count.mean())
+    config = EvolveConfig(**{**SMALL.__dict__, "cell_weights": "count", "refine_steps": 0, "n_genes": (3,)})
+    surface = evolve.fit_pf(pf, bounds, config, progress=False)
+    assert surface.metadata["cell_weights"] == "count"
+
+
 @pytest.mark.parametrize(
     "change",
-    [{"strategy": "nope"}, {"population": 7}, {"selection": "bic"}, {"holdout": 1.0},
+    [{"strategy": "nope"}, {"population": 7}, {"cell_weights": "heavy"}, {"selection": "bic"}, {"holdout": 1.0},
      {"n_genes": ()}, {"selection": "heldout", "holdout": 0.0}],
 )
 def test_bad_config_raises_before_compiling(change):

@@ -154,6 +154,8 @@ def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     fit.add_argument("--generations", type=int, default=300)
     fit.add_argument("--genes", type=_ints, default=(4, 6, 8, 10, 12), help="candidate m, e.g. 4,8,12")
     fit.add_argument("--selection", choices=("heldout", "aic"), default="heldout")
+    fit.add_argument("--cell-weights", choices=("uniform", "count", "sqrt_count"), default="uniform",
+                     help="pf point weights in the fit (uniform: the paper)")
     fit.add_argument("--bins", type=int, default=12, help="cell-means grid bins per feature")
     fit.add_argument("--min-count", type=int, default=3, help="samples needed per pf cell")
     fit.add_argument("--refine-steps", type=int, default=300, help="optax steps (0: no refinement)")
@@ -181,7 +183,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         data=args.data, features=args.features, threshold_quantile=args.threshold_quantile,
         evolve=evolve.EvolveConfig(
             strategy=args.strategy, population=args.population, generations=args.generations,
-            n_genes=args.genes, selection=args.selection, bins=args.bins, min_count=args.min_count,
+            n_genes=args.genes, selection=args.selection, cell_weights=args.cell_weights,
+            bins=args.bins, min_count=args.min_count,
             refine_steps=args.refine_steps, seed=args.seed,
         ),
     )

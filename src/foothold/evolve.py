@@ -38,6 +38,7 @@ from foothold.basis import EXP, DecisionSurface, FeatureBounds, Genes
 from foothold.dataset import PfPoints, cell_means
 
 STRATEGIES = ("paper", "cma_es", "simple_ga", "open_es")
+CELL_WEIGHTS = ("uniform", "count", "sqrt_count")
 INVALID_FITNESS = 1e30  # finite, so rank-based fitness shaping stays well defined
 
 
@@ -53,6 +54,7 @@ class EvolveConfig:
     chunk: int = 25  # generations per jitted scan (and per checkpoint)
     n_genes: tuple[int, ...] = (4, 6, 8, 10, 12)  # candidates for m
     selection: str = "heldout"  # "heldout" (mean |error| on held-out pf) or "aic"
+    cell_weights: str = "uniform"  # pf point weights: "uniform" (the paper), "count", "sqrt_count"
     holdout: float = 0.2  # share of pf points held out
     a_bound: float = 1.5  # |a| <= a_bound, in normalised feature units (K range = [-1, 1])
     b_max: float = 3.49  # 0 <= b <= b_max: power exponents round(b) in 0..3
@@ -71,6 +73,8 @@ class EvolveConfig:
     def validate(self) -> "EvolveConfig":
         if self.strategy not in STRATEGIES:
             raise EvolveError(f"unknown strategy {self.strategy!r}; choose from {STRATEGIES}")
+        if self.cell_weights not in CELL_WEIGHTS:
+            raise EvolveError(f"cell_weights must be one of {CELL_WEIGHTS}, got {self.cell_weights!r}")
         if self.selection not in ("heldout", "aic"):
             raise EvolveError(f"selection must be 'heldout' or 'aic', got {self.selection!r}")
         if self.population < 4 or self.population % 2:
@@ -104,8 +108,13 @@ class FitData(NamedTuple):
     heldout: np.ndarray  # (L**d,) 0/1
 
 
-def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: int) -> FitData:
-    """Normalises the grid of pf points and splits its cells train / held-out at random."""
+def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: int,
+                  cell_weights: str = "uniform") -> FitData:
+    """Normalises the grid of pf points and splits its cells train / held-out at random.
+
+    Every pf point weighs 1 in the paper; ``cell_weights`` "count" / "sqrt_count" weigh it by
+    (the square root of) its sample count instead, normalised to a mean weight of 1, so that
+    sparsely sampled cells at the rim of the K range do not pull the surface as hard."""
     d = len(pf.edges)
     n_levels = max(len(e) - 1 for e in pf.edges)
     levels = np.stack([
@@ -121,7 +130,10 @@ def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: 
     held[np.random.default_rng(seed).permutation(k)[:n_held]] = True
     cells = np.ravel_multi_index(pf.index.T, (n_levels,) * d)
     r, train, heldout = (np.zeros(n_levels**d) for _ in range(3))
-    r[cells], train[cells], heldout[cells] = pf.mean, ~held, held
+    weight = {"uniform": np.ones(k), "count": pf.count.astype(np.float64),
+              "sqrt_count": np.sqrt(pf.count.astype(np.float64))}[cell_weights]
+    weight = weight / weight.mean()
+    r[cells], train[cells], heldout[cells] = pf.mean, weight * ~held, weight * held
     return FitData(levels, r, train, heldout)
 
 
@@ -484,7 +496,8 @@ def fit_pf(
     if len(pf.edges) != len(bounds.low):
         raise EvolveError(f"pf has {len(pf.edges)} features, bounds {len(bounds.low)}")
     key = jax.random.key(config.seed) if key is None else key
-    data = make_fit_data(pf, bounds, holdout=config.holdout, seed=config.seed)
+    data = make_fit_data(pf, bounds, holdout=config.holdout, seed=config.seed,
+                         cell_weights=config.cell_weights)
     n_max = max(config.n_genes)
     folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
     candidates = []
@@ -508,10 +521,13 @@ def fit_pf(
     with jax.enable_x64(True):
         V = np.asarray(jax.jit(basis.design_matrix_grid)(
             Genes(*map(jnp.asarray, chosen.genes)), jnp.asarray(data.levels)))
-    solution = basis.least_squares(V[train], data.r[train], max_condition=config.max_condition)
+    sqrt_w = np.sqrt(data.train[train])  # weighted least squares as in the EA's fitness
+    solution = basis.least_squares(V[train] * sqrt_w[:, None], data.r[train] * sqrt_w,
+                                   max_condition=config.max_condition)
     metadata = {
         "strategy": config.strategy,
         "selection": config.selection,
+        "cell_weights": config.cell_weights,
         "n_genes": chosen.n_genes,
         "train_mae": chosen.train_mae,
         "heldout_mae": chosen.heldout_mae,
