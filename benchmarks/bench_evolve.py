@@ -15,7 +15,6 @@ Usage: python benchmarks/bench_evolve.py [--quick] [--out FILE]
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import statistics
 import time

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from foothold import basis, evolve
-from foothold.basis import DecisionSurface, FeatureBounds, Genes
-from foothold.dataset import cell_means
+from foothold.basis import DecisionSurface
 from foothold.evolve import EvolveConfig, EvolveError, PaperGA, PaperGAParams
 
 # Small, fixed shapes so that every test of this module reuses the same compiled programs.

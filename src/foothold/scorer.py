@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from foothold import runs
-from foothold.basis import BasisError, DecisionSurface, Genes, surface_values
+from foothold.basis import DecisionSurface, Genes, surface_values
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
 LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)
