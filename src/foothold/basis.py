@@ -19,6 +19,10 @@ ill-conditioned; then a Cholesky solve. The same ``solve_gram`` runs for one pro
 (``least_squares``) and, under ``vmap``, for a whole EA population (``population_fitness``).
 MJX cannot run with jax_enable_x64, so float64 is scoped with ``jax.enable_x64(True)`` around
 the calls into this module instead of being switched on globally.
+
+The last section holds the EA's fitness on the pf grid (``FitData``, ``genome_errors``,
+``population_fitness``): the paper's sum of distances sum |P(pf) - r| with c from the Gram
+least squares on the training cells, one compiled shape for every m and data set of a grid.
 """
 
 from __future__ import annotations
@@ -32,8 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from foothold.dataset import PfPoints
+
 TYPES = ("power", "sin", "exp")  # paper eqs. (11), (12), (13)
 POWER, SIN, EXP = 0, 1, 2
+INVALID_FITNESS = 1e30  # finite, so rank-based fitness shaping stays well defined
 DEFAULT_MAX_CONDITION = 1e12  # of the column-scaled Gram matrix; float64 keeps ~4 digits there
 
 
@@ -327,3 +334,81 @@ class DecisionSurface:
             if isinstance(exc, BasisError):
                 raise
             raise BasisError(f"malformed decision surface: {type(exc).__name__}: {exc}") from exc
+
+
+# --- pf grid data and the EA's fitness ------------------------------------------------------
+
+
+class FitData(NamedTuple):
+    """pf points on the full cell grid (fixed shapes): ``levels[j]`` are the normalised bin
+    centres of feature j (padded to a common L); ``r``, ``train``, ``heldout`` are per cell of the
+    L**d grid in C order; cells without a pf point (or padding) have weight 0 in both."""
+
+    levels: np.ndarray  # (d, L) float64
+    r: np.ndarray  # (L**d,) mean slippage per cell
+    train: np.ndarray  # (L**d,) 0/1
+    heldout: np.ndarray  # (L**d,) 0/1
+
+
+def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: int,
+                  cell_weights: str = "uniform") -> FitData:
+    """Normalises the grid of pf points and splits its cells train / held-out at random.
+
+    Every pf point weighs 1 in the paper; ``cell_weights`` "count" / "sqrt_count" weigh it by
+    (the square root of) its sample count instead, normalised to a mean weight of 1, so that
+    sparsely sampled cells at the rim of the K range do not pull the surface as hard."""
+    d = len(pf.edges)
+    n_levels = max(len(e) - 1 for e in pf.edges)
+    levels = np.stack([
+        np.pad(2.0 * (lv - bounds.low[j]) / (bounds.high[j] - bounds.low[j]) - 1.0,
+               (0, n_levels - len(lv)), mode="edge")
+        for j, lv in enumerate(pf.levels)
+    ])
+    k = len(pf.mean)
+    n_held = int(round(holdout * k)) if holdout > 0 else 0
+    if holdout > 0 and (n_held < 1 or k - n_held < 2):
+        raise BasisError(f"{k} pf points are too few for a {holdout:.0%} held-out split")
+    held = np.zeros(k, bool)
+    held[np.random.default_rng(seed).permutation(k)[:n_held]] = True
+    cells = np.ravel_multi_index(pf.index.T, (n_levels,) * d)
+    r, train, heldout = (np.zeros(n_levels**d) for _ in range(3))
+    weight = {"uniform": np.ones(k), "count": pf.count.astype(np.float64),
+              "sqrt_count": np.sqrt(pf.count.astype(np.float64))}[cell_weights]
+    weight = weight / weight.mean()
+    r[cells], train[cells], heldout[cells] = pf.mean, weight * ~held, weight * held
+    return FitData(levels, r, train, heldout)
+
+
+class GenomeErrors(NamedTuple):
+    train_l1: jax.Array  # sum |P - r| over training pf points (the paper's fitness)
+    heldout_l1: jax.Array
+    train_sse: jax.Array  # sum (P - r)^2 over training points (for AIC)
+    coef: jax.Array
+    ok: jax.Array
+
+
+def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -> GenomeErrors:
+    """Coefficients by Gram least squares on the training cells, then errors. Genes past
+    ``n_active`` are masked out, so every m runs on one compiled shape."""
+    V = design_matrix_grid(genes, data.levels)
+    active = jnp.arange(V.shape[1]) <= n_active  # column 0 is the constant
+    G, h, ok = gram_system(V, data.r, data.train)
+    sol = solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok)
+    used = (data.train + data.heldout) > 0
+    # elementwise product + sum: XLA:CPU runs a batched matrix-vector product far slower
+    err = jnp.where(used, jnp.sum(V * sol.coef[None, :], axis=1) - data.r, 0.0)
+    ok = sol.ok & jnp.all(jnp.isfinite(err))
+    l1 = jnp.abs(err)
+    return GenomeErrors(
+        jnp.where(ok, jnp.sum(data.train * l1), INVALID_FITNESS),
+        jnp.where(ok, jnp.sum(data.heldout * l1), INVALID_FITNESS),
+        jnp.where(ok, jnp.sum(data.train * err**2), INVALID_FITNESS),
+        sol.coef,
+        ok,
+    )
+
+
+def population_fitness(genes: Genes, data: FitData, n_active, max_condition: float):
+    """Fitness of a population (P, m, d) of genomes in one vmap."""
+    errors = jax.vmap(genome_errors, in_axes=(0, None, None, None))(genes, data, n_active, max_condition)
+    return errors.train_l1
