@@ -262,7 +262,7 @@ def decision_surface_figure(surface, pf, path: str | os.PathLike, *, fixed=None,
     """Paper Fig. 7: the learned P over (K1, K2) with its pf points. ``surface`` has
     ``predict(K)`` and ``bounds``; ``pf`` is a ``foothold.dataset.PfPoints``. Features past K2
     are held at ``fixed`` (default: their median over the pf points); pf points are drawn at
-    their own K1, K2 whatever their K3."""
+    their own K1, K2 whatever their K3; the infeasible region K2 < |K1| is left blank."""
     low, high = np.asarray(surface.bounds.low), np.asarray(surface.bounds.high)
     d = len(low)
     centers = np.asarray(pf.centers)
@@ -272,6 +272,10 @@ def decision_surface_figure(surface, pf, path: str | os.PathLike, *, fixed=None,
     k1, k2 = np.meshgrid(g1, g2)
     grid = np.stack([k1, k2][:d] + [np.full_like(k1, v) for v in fixed[: max(d - 2, 0)]], axis=-1)
     q = surface.predict(grid)
+    if d > 1:
+        # |K1| <= K2 by eqs. (1)-(2) (|sum dz| <= sum |dz|): the rest of the rectangle never
+        # occurs on a terrain and would only show the polynomial's extrapolation.
+        q = np.where(k2 >= np.abs(k1) - 1e-12, q, np.nan)
 
     fig = plt.figure(figsize=(8, 6))
     ax = fig.add_subplot(projection="3d")
