@@ -88,6 +88,19 @@ def test_batched_over_maps_and_legs_equals_single_calls(rng, maps):
             np.testing.assert_array_equal(batched.verdict[i, leg], one.verdict[0])
 
 
+def test_pure_float32_path_agrees_with_select(maps):
+    import jax
+
+    K, k4 = maps
+    s = Scorer(_surface(), ScorerConfig(q_threshold=1.0))
+    ref = s.select(K[None], k4)
+    pure = jax.jit(lambda sf, K, k4: scorer.assess_local_maps(sf, K, k4, True, k=8.0, q_threshold=1.0))
+    out = pure(s.surface_arrays(), np.asarray(K[None], np.float32), np.asarray(k4, np.float32))
+    assert out.q.dtype == np.float32
+    np.testing.assert_allclose(np.asarray(out.q), ref.q, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(out.best_rc), ref.best_rc)
+
+
 def test_two_feature_scorer_uses_k1_k2_only(maps):
     K, k4 = maps
     genes = Genes(np.array([[POWER, POWER]]), np.zeros((1, 2)), np.array([[1.0, 0.0]]))

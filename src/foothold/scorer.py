@@ -120,6 +120,19 @@ class Scorer:
             object.__setattr__(self, "_arrays", cached)
         return cached
 
+    def surface_arrays(self, dtype=jnp.float32) -> tuple:
+        """(genes, coef, low, high) as jnp arrays of ``dtype``: the ``surface`` argument of
+        ``assess_local_maps`` for a jitted caller (the gait runs in float32 beside MJX)."""
+        s = self.surface
+        cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        genes = Genes(jnp.asarray(s.genes.kind, jnp.int32), cast(s.genes.a), cast(s.genes.b))
+        return genes, cast(s.coef), cast(s.bounds.low), cast(s.bounds.high)
+
+    @property
+    def feature_columns(self) -> tuple[int, ...]:
+        """Columns of a (..., 3) K1..K3 array that this scorer reads."""
+        return tuple(("k1", "k2", "k3").index(name) for name in self.features)
+
     def select(self, K123, k4, reachable=None) -> Assessment:
         """Assesses local maps: ``K123`` (..., n, n, 3) holds K1, K2, K3 (the scorer picks the
         ones it was trained on), ``k4`` (n, n) or (..., n, n) m, ``reachable`` bool or None."""
@@ -133,7 +146,7 @@ class Scorer:
         except ValueError as exc:
             raise ScorerFormatError(f"k4 {k4.shape} / reachable {reachable.shape} do not fit "
                                     f"maps {K123.shape[:-1]}") from exc
-        columns = [("k1", "k2", "k3").index(name) for name in self.features]
+        columns = list(self.feature_columns)
         with jax.enable_x64(True):
             out = _assess_jit(self._surface_arrays(), jnp.asarray(K123[..., columns]), jnp.asarray(k4),
                               jnp.asarray(reachable), self.config.k, float(self.config.q_threshold),
