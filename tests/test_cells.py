@@ -88,3 +88,23 @@ def test_constant_feature_gets_one_cell():
 def test_bad_input_raises(K, r, kwargs):
     with pytest.raises(DatasetError):
         cell_means(K, r, **kwargs)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(deadline=None, max_examples=15)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(5, 300), bins=st.integers(1, 6))
+def test_order_free_and_mass_conserving(seed, n, bins):
+    """pf does not depend on sample order; counts add up; means are count-weighted exactly."""
+    rng = np.random.default_rng(seed)
+    K = rng.normal(size=(n, 2))
+    r = rng.uniform(size=n)
+    pf = cell_means(K, r, bins=bins, min_count=1)
+    perm = rng.permutation(n)
+    shuffled = cell_means(K[perm], r[perm], bins=bins, min_count=1)
+    np.testing.assert_array_equal(pf.index, shuffled.index)
+    np.testing.assert_allclose(pf.mean, shuffled.mean, rtol=1e-12)
+    assert pf.count.sum() == n
+    assert np.sum(pf.mean * pf.count) == pytest.approx(r.sum(), rel=1e-10)

@@ -162,6 +162,16 @@ def test_count_weights_normalised_and_used(small_problem):
     assert surface.metadata["cell_weights"] == "count"
 
 
+def test_aic_selection_picks_the_lowest_aic(small_problem):
+    _, _, pf, bounds, _ = small_problem
+    config = EvolveConfig(**{**SMALL.__dict__, "selection": "aic", "refine_steps": 0})
+    surface = evolve.fit_pf(pf, bounds, config, progress=False)
+    candidates = surface.metadata["candidates"]
+    best = min(candidates, key=lambda c: c["aic"])
+    assert surface.metadata["n_genes"] == best["n_genes"]
+    assert surface.metadata["refinement"] is None
+
+
 @pytest.mark.parametrize(
     "change",
     [{"strategy": "nope"}, {"population": 7}, {"cell_weights": "heavy"}, {"selection": "bic"}, {"holdout": 1.0},
