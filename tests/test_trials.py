@@ -176,3 +176,13 @@ def test_mjx_agrees_with_mujoco_c():
     a, b = c.slippage[ok], mjx.slippage[ok]
     assert spearmanr(a, b).statistic >= PARITY_SPEARMAN_MIN
     assert np.median(np.abs(a - b)) <= PARITY_MEDIAN_DIFF_MAX * np.median(a)
+
+
+def test_contact_height_of_a_sphere_on_a_plane():
+    """A sphere resting on a plane of slope m has its centre r·sqrt(1 + m²) above the plane."""
+    slope = 0.5
+    x = trials.WORLD_ORIGIN[0] + np.arange(trials.WORLD_SHAPE[1]) * trials.WORLD_CELL
+    heights = np.broadcast_to(slope * x, trials.WORLD_SHAPE)[None].astype(np.float32)
+    xy = np.array([[[0.0, 0.0], [0.1, 0.05]]])
+    expected = slope * xy[..., 0] + robot.FOOT_RADIUS * np.sqrt(1 + slope**2)
+    np.testing.assert_allclose(trials.contact_height(heights, xy), expected, atol=1e-4)
