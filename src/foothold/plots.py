@@ -201,7 +201,9 @@ def slippage_cloud(samples: Mapping[str, np.ndarray], path: str | os.PathLike, *
     ax2 = fig.add_subplot(1, 2, 2)
     # Many samples share (K1, K2) exactly (primitives are few shapes), so single points hide
     # each other; the mean per hexagon shows what the cloud says (the filtration idea of §4.2).
-    sc = ax2.hexbin(k1, k2, C=slip, reduce_C_function=np.mean, gridsize=45, mincnt=1,
+    # All ok samples here (the subsample only keeps the 3-D scatter light).
+    sc = ax2.hexbin(np.asarray(samples["k1"])[ok] * 1e3, np.asarray(samples["k2"])[ok] * 1e3,
+                    C=np.asarray(samples["slippage"])[ok], reduce_C_function=np.mean, gridsize=45, mincnt=1,
                     cmap="viridis", vmin=0.0, vmax=vmax, linewidths=0.2)
     ax2.set_xlabel("K1 [mm]")
     ax2.set_ylabel("K2 [mm]")
