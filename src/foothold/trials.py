@@ -9,13 +9,18 @@ One trial (all times from :class:`TrialConfig`; commanded trunk height = mean fo
 ``height``):
 
     settle        all six feet on their footholds, trunk at c0 - s/2 d (s = step_length)
-    lift A        tripod A rises ``lift`` m above its own footholds          ┐ tripod B loaded:
-    move B        trunk advances to c0 + s/2 d, A held up, B carries it       │ p_start = end of
-    hold B                                                                   ┘ settle, p_end here
-    lower A       A back onto its original footholds; reload
-    lift B        tripod B rises                                             ┐ tripod A loaded:
-    move A        trunk goes back to c0 - s/2 d                              │ p_start = end of
-    hold A                                                                   ┘ reload, p_end here
+    swing B       tripod B lifts ``lift`` m and is put back on its footholds (undoes any slide
+                  during the first settle, as a real step would place it), then reloads
+    lift A        tripod A rises above its own footholds               ┐ tripod B loaded:
+    move B        trunk advances to c0 + s/2 d, A held up, B carries it │ p_start = end of B's
+    hold B                                                             ┘ reload, p_end here
+    lower A       A back onto its original footholds, then reloads
+    lift B        tripod B rises                                       ┐ tripod A loaded:
+    move A        trunk goes back to c0 - s/2 d                        │ p_start = end of A's
+    hold A                                                             ┘ reload, p_end here
+
+Measuring from the end of a reload rather than from the touchdown keeps the servo lag of the
+swing out of the measurement (docs/design/physics.md: 3.9 mm vs 0.08 mm median on flat cells).
 
 Joint targets come from the analytic IK (foot world point minus commanded trunk position) and
 are rate-limited to 4.29 rad/s (``robot.rate_limit``); the same (B, T, 18) target array drives
@@ -35,8 +40,11 @@ nominal foothold + offset_i.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from foothold import robot, sim
@@ -209,11 +217,24 @@ def _smooth(u):
     return u * u * (3.0 - 2.0 * u)
 
 
+@functools.partial(jax.jit, static_argnames="dt")
+def _joint_targets(footholds, foot_z, trunk_z, direction, advance, lift, dt):
+    """Foot points in the trunk frame along the trial -> IK -> rate limit, on the device.
+
+    footholds (B, 6, 2), foot_z (B, 6), trunk_z (B,), direction (B, 2): world frame, m;
+    advance (T,): trunk position along the direction, m; lift (T, 6): swing height, m.
+    Returns ctrl (B, T, 18), the initial joint angles (B, 18) and the IK flag (B, 6) over all T.
+    """
+    trunk_xy = advance[None, :, None] * direction[:, None, :]  # (B, T, 2)
+    p_xy = footholds[:, None, :, :] - trunk_xy[:, :, None, :]  # (B, T, 6, 2) trunk frame (yaw 0)
+    p_z = foot_z[:, None, :] + lift[None] - trunk_z[:, None, None]  # (B, T, 6)
+    q, ok = robot.leg_ik(jnp.arange(6), jnp.concatenate([p_xy, p_z[..., None]], axis=-1))
+    q = q.reshape(q.shape[:2] + (18,))
+    return robot.rate_limit(q, q[:, 0], dt), q[:, 0], ok.all(axis=1)
+
+
 def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     """Commanded trunk and foot paths of every world -> IK -> rate-limited joint targets."""
-    import jax
-    import jax.numpy as jnp
-
     n = batch.heights.shape[0]
     steps = config.phase_steps()
     names = list(steps)
@@ -236,32 +257,26 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     ground_z = foot_z - robot.FOOT_RADIUS
     trunk_z = ground_z.mean(axis=1) + config.height
     d = batch.direction  # (B, 2)
-    trunk_xy = progress[None, :, None] * config.step_length * d[:, None, :]  # (B, T, 2)
-    foot_world = np.concatenate([np.broadcast_to(batch.footholds[:, None], (n, n_steps, 6, 2)),
-                                 (foot_z[:, None, :] + lift[None])[..., None]], axis=-1)
-    trunk = np.concatenate([trunk_xy, np.broadcast_to(trunk_z[:, None, None], (n, n_steps, 1))], -1)
-    p_trunk = foot_world - trunk[:, :, None, :]  # (B, T, 6, 3) trunk frame (yaw 0)
-
-    q, ok = jax.jit(robot.leg_ik)(jnp.arange(6), jnp.asarray(p_trunk, jnp.float32))
-    q = q.reshape(n, n_steps, 18)
-    q0 = q[:, 0]
-    ctrl = np.asarray(robot.rate_limit(q, q0, config.dt))
-    qpos0 = np.concatenate([trunk[:, 0], np.tile([1.0, 0, 0, 0], (n, 1)), np.asarray(q0)], axis=1)
+    ctrl, q0, ok = _joint_targets(
+        jnp.asarray(batch.footholds, jnp.float32), jnp.asarray(foot_z, jnp.float32),
+        jnp.asarray(trunk_z, jnp.float32), jnp.asarray(d, jnp.float32),
+        jnp.asarray(progress * config.step_length, jnp.float32), jnp.asarray(lift, jnp.float32),
+        config.dt)
+    trunk0 = np.concatenate([progress[0] * config.step_length * d, trunk_z[:, None]], axis=1)
+    qpos0 = np.concatenate([trunk0, np.tile([1.0, 0, 0, 0], (n, 1)), np.asarray(q0)], axis=1)
     disp = np.concatenate([config.step_length * d, np.zeros((n, 1))], axis=1)  # B's trunk move
     f = np.where(in_a[None, :, None], disp[:, None, :], -disp[:, None, :])
     # loaded phase of B: from the end of its reload (after its own swing) to the end of hold B;
     # of A: from the end of its reload to the end. Not from the touchdown itself: the servos
     # still lag the swing there (3.9 mm median foot motion on flat ground after touchdown).
     marks = (start["lift_a"] - 1, start["lower_a"] - 1, start["lift_b"] - 1, n_steps - 1)
-    return TrialPlan(ctrl=ctrl, qpos0=qpos0, reachable=np.asarray(ok).all(axis=1), marks=marks,
+    return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=marks,
                      trunk_z=trunk_z, f=f)
 
 
 def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndarray) -> np.ndarray:
     """(B, 6, 4): K1..K3 of each foothold cell for its movement direction, and K4 = horizontal
     distance (m) of the foothold from its nominal foothold (the primitive/local-map centre)."""
-    import jax
-
     from foothold.features import cell_features
 
     rc = world_xy_to_rc(footholds)
