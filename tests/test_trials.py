@@ -140,12 +140,7 @@ def test_primitive_batch_places_six_copies():
 def test_creep_is_small_against_the_spread_of_slippage():
     """(a) no-motion creep median x 5 <= p90 - p10 of slip under motion, (b) peaks/edges slip
     more than holes and flat cells (benchmarks/trial_acceptance.py reports the full numbers)."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from trial_acceptance import classify, sweep_sample
-
+    classify, sweep_sample = _acceptance_helpers()
     variants, batch = sweep_sample(140, seed=1)
     config = trials.TrialConfig(backend="c")
     moving = trials.run_trials(batch, config)
@@ -162,13 +157,13 @@ def test_creep_is_small_against_the_spread_of_slippage():
 
 @pytest.mark.slow
 def test_mjx_agrees_with_mujoco_c():
+    """(c) on the first 64 trials of the acceptance sweep sample (all heights 0-4 cm). MJX worlds
+    that blow up on steep cells are flagged (fell) and left out; they must stay a minority."""
     from scipy.stats import spearmanr
 
-    rng = np.random.default_rng(7)
-    grid = [(k, h, a) for k in ("step", "slope", "hole", "peak", "ridge", "groove", "hill")
-            for h in (0.02, 0.04) for a in (0, 45, 90, 135, 180, 225, 270, 315)]
-    variants = [grid[i] for i in rng.permutation(len(grid))[:64]]
-    batch = _batch(variants, rng, offset=0.02)
+    sweep_sample = _acceptance_helpers()[1]
+    _, batch = sweep_sample(280)
+    batch = trials.TrialBatch(*(np.asarray(x)[:64] for x in batch))
     c = trials.run_trials(batch, trials.TrialConfig(backend="c"))
     mjx = trials.run_trials(batch, trials.TrialConfig(backend="mjx"))
     ok = (c.status == 0) & (mjx.status == 0)
@@ -176,6 +171,16 @@ def test_mjx_agrees_with_mujoco_c():
     a, b = c.slippage[ok], mjx.slippage[ok]
     assert spearmanr(a, b).statistic >= PARITY_SPEARMAN_MIN
     assert np.median(np.abs(a - b)) <= PARITY_MEDIAN_DIFF_MAX * np.median(a)
+
+
+def _acceptance_helpers():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from trial_acceptance import classify, sweep_sample
+
+    return classify, sweep_sample
 
 
 def test_contact_height_of_a_sphere_on_a_plane():
