@@ -196,7 +196,7 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 256) -> R
     feet_idx = foot_sensor_slices(model)
     marks_arr = np.asarray(marks)
     parts = []
-    for start in range(0, n_world, chunk):
+    for start in _chunks(n_world, chunk, "MuJoCo C rollout"):
         stop = min(start + chunk, n_world)
         models, states = [], []
         for w in range(start, stop):
@@ -219,11 +219,19 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 256) -> R
             feet=sensordata[:, marks_arr][:, :, feet_idx],
             trunk_pos=qpos[:, marks_arr, 0:3],
             trunk_quat=qpos[:, marks_arr, 3:7],
-            min_trunk_z=np.where(finite, np.nanmin(np.nan_to_num(trunk_z, nan=-np.inf), axis=1), np.nan),
-            min_upright=np.where(finite, np.min(np.nan_to_num(upright, nan=-1.0), axis=1), np.nan),
+            min_trunk_z=np.where(finite, trunk_z.min(axis=1), np.nan),
+            min_upright=np.where(finite, upright.min(axis=1), np.nan),
             finite=finite,
         ))
     return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+
+
+def _chunks(n_world: int, chunk: int, desc: str):
+    """Chunk starts, with a progress bar when there is more than one chunk."""
+    from tqdm import tqdm
+
+    starts = range(0, n_world, chunk)
+    return tqdm(starts, desc=desc, unit="chunk", disable=len(starts) <= 1, leave=False)
 
 
 def _copy_model(model):
@@ -247,7 +255,7 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str) -> Record
     chunk = min(n_world, MJX_CPU_CHUNK) if on_cpu else n_world
     runner = _mjx_runner(model, n_steps, marks, chunk, impl)
     parts = []
-    for start in range(0, n_world, chunk):
+    for start in _chunks(n_world, chunk, "MJX rollout"):
         idx = np.arange(start, start + chunk).clip(max=n_world - 1)  # pad with the last world
         out = runner(hfield[idx], np.asarray(qpos0, np.float32)[idx],
                      np.asarray(qvel0, np.float32)[idx], ctrl[idx])
