@@ -4,7 +4,8 @@
     over a primitive sweep sample; spread of slippage under motion between footholds
     (p90 - p10 of |p_end - p_start|, mm) over the same sample; ratio must be >= 5.
 (b) slippage / |f| by terrain class: peaks, edges and slopes facing away from f vs holes, flat.
-(c) --mjx: MJX vs MuJoCo C on the first 64 trials: Spearman rho, median |difference|.
+(c) --mjx: MJX vs MuJoCo C on the first --mjx-trials (64) trials: Spearman rho, median
+    |difference|, MJX blow-ups (flagged fell), per primitive height.
 
 Usage: PYTHONPATH=src python benchmarks/trial_acceptance.py [--mjx] [--trials N] [--out FILE]
 """
@@ -50,7 +51,8 @@ def classify(variants, result):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=280)
-    parser.add_argument("--mjx", action="store_true", help="also run (c) on the first 64 trials")
+    parser.add_argument("--mjx", action="store_true", help="also run (c) on the first --mjx-trials")
+    parser.add_argument("--mjx-trials", type=int, default=64)
     parser.add_argument("--friction", type=float, default=None)
     parser.add_argument("--solref-time", type=float, default=None, help="contact time constant, s")
     parser.add_argument("--out", default="benchmarks/results/trial_acceptance.json")
@@ -92,16 +94,28 @@ def main(argv=None):
     if args.mjx:
         from scipy.stats import spearmanr
 
-        sub = trials.TrialBatch(*(np.asarray(x)[:64] for x in batch))
+        n = min(args.mjx_trials, args.trials)
+        sub = trials.TrialBatch(*(np.asarray(x)[:n] for x in batch))
         t1 = time.perf_counter()
         mjx = trials.run_trials(sub, dataclasses.replace(config, backend="mjx"))
-        both = (mjx.status == 0) & (moving.status[:64] == 0)
-        a, b = moving.slippage[:64][both], mjx.slippage[both]
-        report["c_mjx"] = {"feet": int(both.sum()), "spearman": float(spearmanr(a, b).statistic),
+        c_status, c_slip = moving.status[:n], moving.slippage[:n]
+        both = (mjx.status == 0) & (c_status == 0)
+        a, b = c_slip[both], mjx.slippage[both]
+        report["c_mjx"] = {"trials": n, "feet": int(both.sum()),
+                           "mjx_fell_worlds": int((mjx.status[:, 0] == trials.STATUS["fell"]).sum()),
+                           "c_fell_worlds": int((c_status[:, 0] == trials.STATUS["fell"]).sum()),
+                           "spearman": float(spearmanr(a, b).statistic),
                            "median_abs_diff": float(np.median(np.abs(a - b))),
                            "median_slippage_c": float(np.median(a)),
                            "ratio": float(np.median(np.abs(a - b)) / np.median(a)),
-                           "wall_s": time.perf_counter() - t1}
+                           "wall_s": time.perf_counter() - t1, "by_height": {}}
+        heights = np.array([v[1] for v in variants[:n]])
+        for h in np.unique(heights[heights > 0]):
+            sel = (heights == h)[:, None] & both
+            report["c_mjx"]["by_height"][f"{h:.2f}"] = {
+                "worlds": int((heights == h).sum()),
+                "mjx_fell_worlds": int((mjx.status[heights == h, 0] == trials.STATUS["fell"]).sum()),
+                "spearman": float(spearmanr(c_slip[sel], mjx.slippage[sel]).statistic)}
     atomic_write_json(args.out, report)
     print(json.dumps({k: v for k, v in report.items() if k != "config"}, indent=1))
 
