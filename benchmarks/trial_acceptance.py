@@ -55,11 +55,14 @@ def main(argv=None):
     parser.add_argument("--mjx-trials", type=int, default=64)
     parser.add_argument("--friction", type=float, default=None)
     parser.add_argument("--solref-time", type=float, default=None, help="contact time constant, s")
+    parser.add_argument("--dt", type=float, default=None, help="time step, s")
     parser.add_argument("--out", default="benchmarks/results/trial_acceptance.json")
     args = parser.parse_args(argv)
     config = trials.TrialConfig(backend="c")
     if args.friction is not None:
         config = dataclasses.replace(config, friction=args.friction)
+    if args.dt is not None:
+        config = dataclasses.replace(config, dt=args.dt)
     if args.solref_time is not None:
         config = dataclasses.replace(config, solref=(args.solref_time, 1.0))
     variants, batch = sweep_sample(args.trials)
