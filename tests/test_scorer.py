@@ -229,13 +229,25 @@ def test_primitive_ranking_detects_a_wrong_surface(rng):
     assert scorer.primitive_ranking(right, samples)["holds"]
 
 
-@pytest.mark.slow
-def test_primitive_sweep_ranks_peaks_and_edges_worse_than_holes_and_flat(tmp_path):
-    """Acceptance on real data: set FOOTHOLD_SWEEP_DIR to a primitive sweep run folder."""
+@pytest.fixture(scope="module")
+def paper_sweep(tmp_path_factory):
+    """The `paper` primitive sweep (5,600 trials, about 2 min with MuJoCo C on 2 cores), or the
+    sweep run folder named by FOOTHOLD_SWEEP_DIR."""
     data = os.environ.get("FOOTHOLD_SWEEP_DIR")
-    if not data:
-        pytest.skip("FOOTHOLD_SWEEP_DIR (a primitive sweep run folder) is not set")
-    config = scorer.FitRunConfig(data=data, features=("k1", "k2"),
+    if data:
+        return data
+    from foothold import collect
+
+    out = tmp_path_factory.mktemp("sweep") / "paper"
+    return str(collect.collect_primitives("paper", out, backend="c", progress=False, figures=False))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("features", [("k1", "k2"), ("k1", "k2", "k3")])
+def test_primitive_sweep_ranks_peaks_and_edges_worse_than_holes_and_flat(paper_sweep, features, tmp_path):
+    """Acceptance on real data (paper Fig. 7): the surface fitted on the primitive sweep scores
+    peaks and step edges worse than holes and flat cells."""
+    config = scorer.FitRunConfig(data=paper_sweep, features=features,
                                  evolve=EvolveConfig(generations=200, n_genes=(4, 6, 8)))
     scorer.fit_run(config, tmp_path / "fit", progress=False)
     report = json.loads((tmp_path / "fit" / "fit.json").read_text())
