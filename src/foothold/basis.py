@@ -15,14 +15,16 @@ on a and b make sense for every feature.
 The coefficients c solve the Gram system G c = V^T r (7)-(9) in float64, never through an
 explicit inverse: columns are scaled to unit norm, non-finite rows never reach LAPACK (it can hang
 on inf), and a ridge is added, recorded and warned about when the scaled Gram matrix is
-ill-conditioned; then a Cholesky solve. The same ``solve_gram`` runs for one problem
-(``least_squares``) and, under ``vmap``, for a whole EA population (``population_fitness``).
+ill-conditioned; then a Cholesky solve. The same ``solve_normal_equations`` runs for one
+problem (``least_squares``) and, batched, for a whole EA population (``population_fitness``).
 MJX cannot run with jax_enable_x64, so float64 is scoped with ``jax.enable_x64(True)`` around
 the calls into this module instead of being switched on globally.
 
 The last section holds the EA's fitness on the pf grid (``FitData``, ``genome_errors``,
 ``population_fitness``): the paper's sum of distances sum |P(pf) - r| with c from the Gram
 least squares on the training cells, one compiled shape for every m and data set of a grid.
+There V is never formed: G, h and V c come from the per-feature factors (``grid_gram``,
+``grid_values``), with one matrix product for the whole population.
 """
 
 from __future__ import annotations
@@ -122,21 +124,81 @@ def design_matrix(genes: Genes, Kn):
     return jnp.concatenate([jnp.ones_like(phi[:, :1]), phi], axis=1)
 
 
-def design_matrix_grid(genes: Genes, levels):
-    """V (9) on the full grid of ``levels`` (d, L): (L**d, m + 1), cells in C order.
+def grid_factors(genes: Genes, levels):
+    """Every factor f_ij on the L levels of its feature, constant column first:
+    (d, L, *batch, m + 1) for genes (*batch, m, d) and normalised levels (d, L).
 
-    Cell means pf sit on a regular grid, and phi_i is a product over features, so each factor is
-    evaluated on L values per feature and V is an outer product: no gather, few transcendentals.
-    Cells without a pf point get weight 0 in the fit (see ``foothold.evolve.FitData``).
+    Cell means pf sit on a regular grid and phi_i is a product over features, so V on the grid
+    is fixed by these L * d * m values: few transcendentals, no gather.
     """
-    f = factor(genes.kind[None], genes.a[None], genes.b[None], levels.T[:, None, :])  # (L, m, d)
-    f = jnp.concatenate([jnp.ones_like(f[:, :1]), f], axis=1)  # constant first: (L, m + 1, d)
-    # Built with the gene axis minor, as the Gram product wants it: a transposed V costs
-    # XLA:CPU a threefold slower product.
-    V = f[:, :, 0]
-    for j in range(1, levels.shape[0]):
-        V = (V[:, None, :] * f[None, :, :, j]).reshape(-1, f.shape[1])
+    def per_feature(x):  # (*batch, m, d) -> (d, 1, *batch, m)
+        return jnp.moveaxis(x, -1, 0)[:, None]
+
+    x = levels.reshape(levels.shape + (1,) * (genes.kind.ndim - 1))
+    f = factor(per_feature(genes.kind), per_feature(genes.a), per_feature(genes.b), x)
+    return jnp.concatenate([jnp.ones_like(f[..., :1]), f], axis=-1)
+
+
+def design_matrix_grid(genes: Genes, levels):
+    """V (9) on the full grid of ``levels`` (d, L): (L**d, m + 1), cells in C order, an outer
+    product of ``grid_factors``. Cells without a pf point get weight 0 in the fit (see
+    ``FitData``); the EA's fitness never forms V (``grid_gram``, ``grid_values``)."""
+    F = grid_factors(genes, levels)  # (d, L, m + 1)
+    V = F[0]
+    for j in range(1, F.shape[0]):
+        V = (V[:, None, :] * F[j][None]).reshape(-1, F.shape[-1])
     return V
+
+
+def _rows_of_other_features(F):
+    """prod_{j >= 1} F_j on the grid of features 2..d: (L**(d-1), *rest), C order."""
+    rows = jnp.ones((1,) + F.shape[2:], F.dtype)
+    for j in range(1, F.shape[0]):
+        rows = (rows[:, None] * F[j][None]).reshape((-1,) + F.shape[2:])
+    return rows
+
+
+def grid_gram(F, weight, weighted_r):
+    """G = V^T W V (7) and h = V^T W r on the full grid without forming V (paper (7), (9)).
+
+    ``F`` (d, L, *batch, n) from ``grid_factors``; ``weight`` and ``weighted_r`` = weight * r
+    (L**d,) per cell in C order. With A_j[l, p, q] = F_j[l, p] F_j[l, q],
+    G_pq = sum_l w[l_1, .., l_d] prod_j A_j[l_j, p, q]: the products of features 2..d for the
+    upper-triangle pairs (p, q) of the whole batch meet the weight grid in ONE matrix product
+    (L, L**(d-1)) @ (L**(d-1), batch * pairs), then feature 1 is summed over its L levels.
+    Any inf/NaN in F or r (even in a cell of weight 0) makes G or h non-finite; returns
+    (G (*batch, n, n), h (*batch, n), ok (*batch,)).
+    """
+    L, n = F.shape[1], F.shape[-1]
+    batch = F.shape[2:-1]
+    # Pairs p <= q as row slices of the gene axis: a gather here ran 5x slower on XLA:CPU (it
+    # puts the pair axis major). Row 0 comes first: the pairs (0, q) are the columns of V.
+    A = jnp.concatenate([F[..., p:p + 1] * F[..., p:] for p in range(n)], axis=-1)
+    first, second = np.triu_indices(n)  # the same order
+    to_full = np.zeros((len(first), n * n), F.dtype)  # 0/1: pair k -> entries (p, q) and (q, p)
+    to_full[np.arange(len(first)), first * n + second] = to_full[np.arange(len(first)), second * n + first] = 1
+
+    def sum_feature_one(M, F1):  # sum_l F1[l] M[l] over the L levels of feature 1, unrolled:
+        total = F1[0] * M[0]  # XLA:CPU sums over a leading axis several times slower
+        for level in range(1, L):
+            total = total + F1[level] * M[level]
+        return total
+
+    rows = _rows_of_other_features(A)  # (L**(d-1), *batch, pairs)
+    M = (weight.reshape(L, -1) @ rows.reshape(rows.shape[0], -1)).reshape((L,) + A.shape[2:])
+    G = (sum_feature_one(M, A[0]) @ to_full).reshape(batch + (n, n))  # exact: 0/1 weights
+    V_rows = _rows_of_other_features(F)  # V on features 2..d (shared with grid_values by CSE)
+    Mh = (weighted_r.reshape(L, -1) @ V_rows.reshape(V_rows.shape[0], -1)).reshape(F.shape[1:])
+    h = sum_feature_one(Mh, F[0])
+    return G, h, jnp.all(jnp.isfinite(G), axis=(-2, -1)) & jnp.all(jnp.isfinite(h), axis=-1)
+
+
+def grid_values(F, coef):
+    """V c on the full grid (L**d values per genome, C order) without forming V: the L x n
+    feature-1 factors times c meet the products of the other features, per genome."""
+    rows = _rows_of_other_features(F)  # (L**(d-1), *batch, n)
+    values = jnp.einsum("a...q,b...q->...ab", coef * F[0], rows)
+    return values.reshape(values.shape[:-2] + (-1,))
 
 
 class GramSolution(NamedTuple):
@@ -164,23 +226,25 @@ def solve_normal_equations(G, h, active=None, *, max_condition: float = DEFAULT_
                            ok=True) -> "GramSolution":
     """Solves G c = h (8) without an inverse: unit-diagonal column scaling, a ridge when the
     scaled matrix is ill-conditioned, then Cholesky. ``active`` (n,) bool masks columns out
-    (their coefficient is 0). Jittable and vmappable; run it in float64."""
-    n_cols = G.shape[0]
+    (their coefficient is 0). G (*batch, n, n), h (*batch, n): leading axes are a batch of
+    problems. Jittable and vmappable; run it in float64."""
+    n_cols = G.shape[-1]
+    eye = jnp.eye(n_cols, dtype=G.dtype)
     active = jnp.ones(n_cols, bool) if active is None else active
-    ok = ok & jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(h))
+    ok = ok & jnp.all(jnp.isfinite(G), axis=(-2, -1)) & jnp.all(jnp.isfinite(h), axis=-1)
     G = jnp.where(jnp.isfinite(G), G, 0.0)
     h = jnp.where(jnp.isfinite(h), h, 0.0)
     # Column scaling to a unit diagonal; empty or masked columns become identity rows (c = 0).
-    diag = jnp.diag(G)
+    diag = jnp.diagonal(G, axis1=-2, axis2=-1)
     live = active & (diag > 0)
     scale = jnp.where(live, jnp.sqrt(jnp.where(live, diag, 1.0)), 1.0)
-    Gs = G / scale[:, None] / scale[None, :]
-    Gs = jnp.where(live[:, None] & live[None, :], Gs, 0.0) + jnp.diag(jnp.where(live, 0.0, 1.0))
+    Gs = G / scale[..., :, None] / scale[..., None, :]
+    Gs = jnp.where(live[..., :, None] & live[..., None, :], Gs, 0.0) + eye * jnp.where(live, 0.0, 1.0)[..., None, :]
     hs = jnp.where(live, h / scale, 0.0)
     # The condition number only chooses the ridge: no gradient flows through the eigenvalues
     # (they are degenerate for masked columns, where eigh's derivative is undefined).
     eig = jnp.linalg.eigvalsh(jax.lax.stop_gradient(Gs))
-    eig_min, eig_max = jnp.maximum(eig[0], 0.0), eig[-1]
+    eig_min, eig_max = jnp.maximum(eig[..., 0], 0.0), eig[..., -1]
     condition = eig_max / jnp.maximum(eig_min, jnp.finfo(Gs.dtype).tiny)
     # The smallest ridge that brings the condition number down to max_condition.
     ridge = jnp.where(
@@ -188,12 +252,12 @@ def solve_normal_equations(G, h, active=None, *, max_condition: float = DEFAULT_
         jnp.maximum((eig_max - max_condition * eig_min) / (max_condition - 1.0), 0.0),
         0.0,
     )
-    L = jnp.linalg.cholesky(Gs + ridge * jnp.eye(n_cols, dtype=Gs.dtype))
-    y = jax.scipy.linalg.solve_triangular(L, hs, lower=True)
-    cs = jax.scipy.linalg.solve_triangular(L.T, y, lower=False)
+    L = jnp.linalg.cholesky(Gs + ridge[..., None, None] * eye)
+    y = jax.scipy.linalg.solve_triangular(L, hs[..., None], lower=True)
+    cs = jax.scipy.linalg.solve_triangular(L, y, lower=True, trans="T")[..., 0]
     coef = jnp.where(live, cs / scale, 0.0)
-    ok = ok & jnp.all(jnp.isfinite(coef))
-    return GramSolution(jnp.where(ok, coef, 0.0), ridge, condition, ok)
+    ok = ok & jnp.all(jnp.isfinite(coef), axis=-1)
+    return GramSolution(jnp.where(ok[..., None], coef, 0.0), ridge, condition, ok)
 
 
 def solve_gram(V, r, weight, active=None, *, max_condition: float = DEFAULT_MAX_CONDITION):
@@ -388,27 +452,26 @@ class GenomeErrors(NamedTuple):
 
 
 def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -> GenomeErrors:
-    """Coefficients by Gram least squares on the training cells, then errors. Genes past
-    ``n_active`` are masked out, so every m runs on one compiled shape."""
-    V = design_matrix_grid(genes, data.levels)
-    active = jnp.arange(V.shape[1]) <= n_active  # column 0 is the constant
-    G, h, ok = gram_system(V, data.r, data.train)
+    """Coefficients by Gram least squares on the training cells, then errors, for one genome
+    (m, d) or a batch (*batch, m, d) at once (one matrix product for the whole batch, see
+    ``grid_gram``). Genes past ``n_active`` are masked out, so every m runs on one compiled shape."""
+    F = grid_factors(genes, data.levels)
+    active = jnp.arange(F.shape[-1]) <= n_active  # column 0 is the constant
+    G, h, ok = grid_gram(F, data.train, data.train * data.r)
     sol = solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok)
     used = (data.train + data.heldout) > 0
-    # elementwise product + sum: XLA:CPU runs a batched matrix-vector product far slower
-    err = jnp.where(used, jnp.sum(V * sol.coef[None, :], axis=1) - data.r, 0.0)
-    ok = sol.ok & jnp.all(jnp.isfinite(err))
+    err = jnp.where(used, grid_values(F, sol.coef) - data.r, 0.0)
+    ok = sol.ok & jnp.all(jnp.isfinite(err), axis=-1)
     l1 = jnp.abs(err)
     return GenomeErrors(
-        jnp.where(ok, jnp.sum(data.train * l1), INVALID_FITNESS),
-        jnp.where(ok, jnp.sum(data.heldout * l1), INVALID_FITNESS),
-        jnp.where(ok, jnp.sum(data.train * err**2), INVALID_FITNESS),
+        jnp.where(ok, jnp.sum(data.train * l1, axis=-1), INVALID_FITNESS),
+        jnp.where(ok, jnp.sum(data.heldout * l1, axis=-1), INVALID_FITNESS),
+        jnp.where(ok, jnp.sum(data.train * err**2, axis=-1), INVALID_FITNESS),
         sol.coef,
         ok,
     )
 
 
 def population_fitness(genes: Genes, data: FitData, n_active, max_condition: float):
-    """Fitness of a population (P, m, d) of genomes in one vmap."""
-    errors = jax.vmap(genome_errors, in_axes=(0, None, None, None))(genes, data, n_active, max_condition)
-    return errors.train_l1
+    """Fitness of a population (P, m, d) of genomes, all in one batch."""
+    return genome_errors(genes, data, n_active, max_condition).train_l1
