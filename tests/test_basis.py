@@ -21,8 +21,12 @@ from foothold.basis import (
     design_matrix,
     design_matrix_grid,
     factor,
+    grid_factors,
+    grid_gram,
+    grid_values,
     least_squares,
     solve_gram,
+    solve_normal_equations,
     validate_genes,
 )
 
@@ -145,6 +149,47 @@ def test_grid_design_matrix_equals_direct(rng):
     assert direct.shape == on_grid.shape == (4**d, m + 1)
     np.testing.assert_allclose(on_grid, direct, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(direct[:, 0], 1.0)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_grid_gram_and_values_equal_the_design_matrix_products(rng, d):
+    P, m, L = 4, 5, 4
+    weight = rng.uniform(0, 2, L**d) * (rng.uniform(size=L**d) > 0.3)  # empty cells weigh 0
+    r = rng.normal(size=L**d)
+    coef = rng.normal(size=(P, m + 1))
+    with jax.enable_x64(True):
+        genes = Genes(jnp.asarray(rng.integers(0, 3, (P, m, d)), jnp.int32),
+                      jnp.asarray(rng.uniform(-1, 1, (P, m, d))), jnp.asarray(rng.uniform(0, 3, (P, m, d))))
+        levels = jnp.asarray(np.sort(rng.uniform(-1, 1, (d, L)), axis=1))
+        F = grid_factors(genes, levels)
+        G, h, ok = grid_gram(F, jnp.asarray(weight), jnp.asarray(weight * r))
+        values = np.asarray(grid_values(F, jnp.asarray(coef)))
+        for p in range(P):
+            V = np.asarray(design_matrix_grid(jax.tree.map(lambda x: x[p], genes), levels))
+            np.testing.assert_allclose(G[p], V.T @ (weight[:, None] * V), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(h[p], V.T @ (weight * r), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(values[p], V @ coef[p], rtol=1e-12, atol=1e-12)
+        assert np.asarray(ok).all()
+        # inf in a cell of weight 0 still marks the genome (no inf/NaN may reach LAPACK)
+        _, _, ok = grid_gram(F.at[0, 1, 2, 3].set(jnp.inf), jnp.asarray(weight), jnp.asarray(weight * r))
+    assert np.asarray(ok).tolist() == [True, True, False, True]
+
+
+@pytest.mark.parametrize("n_singular", [0, 3, 12])  # none / few / more than EXACT_CONDITION_SUBSET
+def test_screened_condition_gives_the_exact_ridge_and_coefficients(rng, n_singular):
+    V = rng.normal(size=(20, 50, 6)) * np.logspace(-2, 2, 6)
+    V[:n_singular, :, 5] = 3.0 * V[:n_singular, :, 2]  # collinear columns: these need the ridge
+    G = np.einsum("bni,bnk->bik", V, V)
+    h = np.einsum("bni,bn->bi", V, rng.normal(size=(20, 50)))
+    with jax.enable_x64(True):
+        exact = solve_normal_equations(jnp.asarray(G), jnp.asarray(h))
+        screened = solve_normal_equations(jnp.asarray(G), jnp.asarray(h), exact_condition=False)
+    ridged = np.asarray(exact.ridge) > 0
+    assert ridged.sum() == n_singular
+    np.testing.assert_array_equal(screened.ridge, exact.ridge)
+    np.testing.assert_allclose(screened.coef, exact.coef, rtol=1e-12)
+    np.testing.assert_array_equal(screened.condition[ridged], exact.condition[ridged])
+    assert np.all(np.asarray(screened.condition) >= np.asarray(exact.condition) * (1 - 1e-9))
 
 
 def test_feature_bounds_normalise_and_contain():

@@ -44,6 +44,8 @@ TYPES = ("power", "sin", "exp")  # paper eqs. (11), (12), (13)
 POWER, SIN, EXP = 0, 1, 2
 INVALID_FITNESS = 1e30  # finite, so rank-based fitness shaping stays well defined
 DEFAULT_MAX_CONDITION = 1e12  # of the column-scaled Gram matrix; float64 keeps ~4 digits there
+CONDITION_BOUND_MARGIN = 4.0  # round-off headroom before the cheap condition bound is trusted
+EXACT_CONDITION_SUBSET = 8  # flagged matrices of a batch whose eigenvalues are computed alone
 
 
 class BasisError(ValueError):
@@ -222,12 +224,61 @@ def gram_system(V, r, weight):
     return G, h, jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(h))
 
 
+def _exact_factor(Gs, max_condition):
+    """Condition number of the unit-diagonal Gs from its eigenvalues, the smallest ridge that
+    brings it down to max_condition, and the Cholesky factor of Gs + ridge I."""
+    # The condition number only chooses the ridge: no gradient flows through the eigenvalues
+    # (they are degenerate for masked columns, where eigh's derivative is undefined).
+    eig = jnp.linalg.eigvalsh(jax.lax.stop_gradient(Gs))
+    eig_min, eig_max = jnp.maximum(eig[..., 0], 0.0), eig[..., -1]
+    condition = eig_max / jnp.maximum(eig_min, jnp.finfo(Gs.dtype).tiny)
+    ridge = jnp.where(
+        condition > max_condition,
+        jnp.maximum((eig_max - max_condition * eig_min) / (max_condition - 1.0), 0.0),
+        0.0,
+    )
+    eye = jnp.eye(Gs.shape[-1], dtype=Gs.dtype)
+    return condition, ridge, jnp.linalg.cholesky(Gs + ridge[..., None, None] * eye)
+
+
+def _screened_factor(Gs, max_condition):
+    """``_exact_factor`` for a batch (B, n, n), with eigenvalues only where a cheap bound cannot
+    rule out a ridge: cond <= max_i sum_j |Gs_ij| * trace(Gs^-1) (Gershgorin bounds the largest
+    eigenvalue, trace(Gs^-1) >= 1 / the smallest), from the Cholesky factor the solve needs
+    anyway. The ridge and the factor are exactly ``_exact_factor``'s; ``condition`` is exact
+    where the bound exceeds max_condition / CONDITION_BOUND_MARGIN, else that upper bound."""
+    n_batch, n_cols = Gs.shape[0], Gs.shape[-1]
+    eye = jnp.broadcast_to(jnp.eye(n_cols, dtype=Gs.dtype), Gs.shape)
+    chol = jnp.linalg.cholesky(Gs)  # NaN where Gs is not numerically positive definite
+    inverse = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)  # chol^-1
+    bound = jax.lax.stop_gradient(
+        jnp.max(jnp.sum(jnp.abs(Gs), axis=-1), axis=-1) * jnp.sum(inverse**2, axis=(-2, -1)))
+    flagged = ~(bound <= max_condition / CONDITION_BOUND_MARGIN)  # NaN bound: flagged
+    n_few = min(EXACT_CONDITION_SUBSET, n_batch)
+    no_ridge = jnp.zeros(n_batch, Gs.dtype)
+
+    def few():  # eigenvalues of the (at most n_few) flagged matrices alone
+        _, index = jax.lax.top_k(flagged.astype(Gs.dtype), n_few)
+        condition, ridge, factor_ = _exact_factor(Gs[index], max_condition)
+        pick = flagged[index]
+        return (bound.at[index].set(jnp.where(pick, condition, bound[index])),
+                no_ridge.at[index].set(jnp.where(pick, ridge, 0.0)),
+                chol.at[index].set(jnp.where(pick[:, None, None], factor_, chol[index])))
+
+    n_flagged = jnp.sum(flagged)
+    branch = (n_flagged > 0).astype(jnp.int32) + (n_flagged > n_few).astype(jnp.int32)
+    return jax.lax.switch(branch, (lambda: (bound, no_ridge, chol), few,
+                                   lambda: _exact_factor(Gs, max_condition)))
+
+
 def solve_normal_equations(G, h, active=None, *, max_condition: float = DEFAULT_MAX_CONDITION,
-                           ok=True) -> "GramSolution":
+                           ok=True, exact_condition: bool = True) -> "GramSolution":
     """Solves G c = h (8) without an inverse: unit-diagonal column scaling, a ridge when the
     scaled matrix is ill-conditioned, then Cholesky. ``active`` (n,) bool masks columns out
     (their coefficient is 0). G (*batch, n, n), h (*batch, n): leading axes are a batch of
-    problems. Jittable and vmappable; run it in float64."""
+    problems. ``exact_condition=False`` computes eigenvalues only where a cheap bound cannot rule
+    out the ridge (same ridge and coefficients; ``condition`` is then an upper bound where it
+    is far below max_condition, see ``_screened_factor``). Jittable and vmappable; float64."""
     n_cols = G.shape[-1]
     eye = jnp.eye(n_cols, dtype=G.dtype)
     active = jnp.ones(n_cols, bool) if active is None else active
@@ -241,18 +292,12 @@ def solve_normal_equations(G, h, active=None, *, max_condition: float = DEFAULT_
     Gs = G / scale[..., :, None] / scale[..., None, :]
     Gs = jnp.where(live[..., :, None] & live[..., None, :], Gs, 0.0) + eye * jnp.where(live, 0.0, 1.0)[..., None, :]
     hs = jnp.where(live, h / scale, 0.0)
-    # The condition number only chooses the ridge: no gradient flows through the eigenvalues
-    # (they are degenerate for masked columns, where eigh's derivative is undefined).
-    eig = jnp.linalg.eigvalsh(jax.lax.stop_gradient(Gs))
-    eig_min, eig_max = jnp.maximum(eig[..., 0], 0.0), eig[..., -1]
-    condition = eig_max / jnp.maximum(eig_min, jnp.finfo(Gs.dtype).tiny)
-    # The smallest ridge that brings the condition number down to max_condition.
-    ridge = jnp.where(
-        condition > max_condition,
-        jnp.maximum((eig_max - max_condition * eig_min) / (max_condition - 1.0), 0.0),
-        0.0,
-    )
-    L = jnp.linalg.cholesky(Gs + ridge[..., None, None] * eye)
+    if exact_condition:
+        condition, ridge, L = _exact_factor(Gs, max_condition)
+    else:
+        batch = Gs.shape[:-2]
+        condition, ridge, L = (x.reshape(batch + x.shape[1:]) for x in
+                               _screened_factor(Gs.reshape((-1, n_cols, n_cols)), max_condition))
     y = jax.scipy.linalg.solve_triangular(L, hs[..., None], lower=True)
     cs = jax.scipy.linalg.solve_triangular(L, y, lower=True, trans="T")[..., 0]
     coef = jnp.where(live, cs / scale, 0.0)
@@ -458,7 +503,7 @@ def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -
     F = grid_factors(genes, data.levels)
     active = jnp.arange(F.shape[-1]) <= n_active  # column 0 is the constant
     G, h, ok = grid_gram(F, data.train, data.train * data.r)
-    sol = solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok)
+    sol = solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok, exact_condition=False)
     used = (data.train + data.heldout) > 0
     err = jnp.where(used, grid_values(F, sol.coef) - data.r, 0.0)
     ok = sol.ok & jnp.all(jnp.isfinite(err), axis=-1)
