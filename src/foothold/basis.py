@@ -145,17 +145,14 @@ def design_matrix_grid(genes: Genes, levels):
     """V (9) on the full grid of ``levels`` (d, L): (L**d, m + 1), cells in C order, an outer
     product of ``grid_factors``. Cells without a pf point get weight 0 in the fit (see
     ``FitData``); the EA's fitness never forms V (``grid_gram``, ``grid_values``)."""
-    F = grid_factors(genes, levels)  # (d, L, m + 1)
-    V = F[0]
-    for j in range(1, F.shape[0]):
-        V = (V[:, None, :] * F[j][None]).reshape(-1, F.shape[-1])
-    return V
+    return _grid_rows(grid_factors(genes, levels), first=0)
 
 
-def _rows_of_other_features(F):
-    """prod_{j >= 1} F_j on the grid of features 2..d: (L**(d-1), *rest), C order."""
+def _grid_rows(F, first=1):
+    """prod_{j >= first} F_j on the grid of features first..d-1: (L**(d-first), *rest), C order;
+    ``first=1`` leaves feature 1 to be summed by the caller."""
     rows = jnp.ones((1,) + F.shape[2:], F.dtype)
-    for j in range(1, F.shape[0]):
+    for j in range(first, F.shape[0]):
         rows = (rows[:, None] * F[j][None]).reshape((-1,) + F.shape[2:])
     return rows
 
@@ -186,10 +183,10 @@ def grid_gram(F, weight, weighted_r):
             total = total + F1[level] * M[level]
         return total
 
-    rows = _rows_of_other_features(A)  # (L**(d-1), *batch, pairs)
+    rows = _grid_rows(A)  # (L**(d-1), *batch, pairs)
     M = (weight.reshape(L, -1) @ rows.reshape(rows.shape[0], -1)).reshape((L,) + A.shape[2:])
     G = (sum_feature_one(M, A[0]) @ to_full).reshape(batch + (n, n))  # exact: 0/1 weights
-    V_rows = _rows_of_other_features(F)  # V on features 2..d (shared with grid_values by CSE)
+    V_rows = _grid_rows(F)  # V on features 2..d (shared with grid_values by CSE)
     Mh = (weighted_r.reshape(L, -1) @ V_rows.reshape(V_rows.shape[0], -1)).reshape(F.shape[1:])
     h = sum_feature_one(Mh, F[0])
     return G, h, jnp.all(jnp.isfinite(G), axis=(-2, -1)) & jnp.all(jnp.isfinite(h), axis=-1)
@@ -198,7 +195,7 @@ def grid_gram(F, weight, weighted_r):
 def grid_values(F, coef):
     """V c on the full grid (L**d values per genome, C order) without forming V: the L x n
     feature-1 factors times c meet the products of the other features, per genome."""
-    rows = _rows_of_other_features(F)  # (L**(d-1), *batch, n)
+    rows = _grid_rows(F)  # (L**(d-1), *batch, n)
     values = jnp.einsum("a...q,b...q->...ab", coef * F[0], rows)
     return values.reshape(values.shape[:-2] + (-1,))
 
