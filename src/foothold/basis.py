@@ -168,8 +168,7 @@ def grid_gram(F, weight, weighted_r):
     Any inf/NaN in F or r (even in a cell of weight 0) makes G or h non-finite; returns
     (G (*batch, n, n), h (*batch, n), ok (*batch,)).
     """
-    L, n = F.shape[1], F.shape[-1]
-    batch = F.shape[2:-1]
+    L, n, batch = F.shape[1], F.shape[-1], F.shape[2:-1]
     # Pairs p <= q as row slices of the gene axis: a gather here ran 5x slower on XLA:CPU (it
     # puts the pair axis major). Row 0 comes first: the pairs (0, q) are the columns of V.
     A = jnp.concatenate([F[..., p:p + 1] * F[..., p:] for p in range(n)], axis=-1)
@@ -215,8 +214,7 @@ def gram_system(V, r, weight):
     ``solve_normal_equations`` detects and replaces before LAPACK, returning ``ok = False``;
     ``least_squares`` drops such rows on the host first.
     """
-    Vw = V * weight[:, None]
-    G = jnp.einsum("ni,nk->ik", Vw, V)
+    G = jnp.einsum("ni,nk->ik", V * weight[:, None], V)
     h = jnp.sum(V * (weight * r)[:, None], axis=0)
     return G, h, jnp.all(jnp.isfinite(G)) & jnp.all(jnp.isfinite(h))
 
@@ -229,13 +227,9 @@ def _exact_factor(Gs, max_condition):
     eig = jnp.linalg.eigvalsh(jax.lax.stop_gradient(Gs))
     eig_min, eig_max = jnp.maximum(eig[..., 0], 0.0), eig[..., -1]
     condition = eig_max / jnp.maximum(eig_min, jnp.finfo(Gs.dtype).tiny)
-    ridge = jnp.where(
-        condition > max_condition,
-        jnp.maximum((eig_max - max_condition * eig_min) / (max_condition - 1.0), 0.0),
-        0.0,
-    )
-    eye = jnp.eye(Gs.shape[-1], dtype=Gs.dtype)
-    return condition, ridge, jnp.linalg.cholesky(Gs + ridge[..., None, None] * eye)
+    ridge = jnp.where(condition > max_condition, jnp.maximum(
+        (eig_max - max_condition * eig_min) / (max_condition - 1.0), 0.0), 0.0)
+    return condition, ridge, jnp.linalg.cholesky(Gs + ridge[..., None, None] * jnp.eye(Gs.shape[-1], dtype=Gs.dtype))
 
 
 def _screened_factor(Gs, max_condition):
@@ -244,15 +238,13 @@ def _screened_factor(Gs, max_condition):
     eigenvalue, trace(Gs^-1) >= 1 / the smallest), from the Cholesky factor the solve needs
     anyway. The ridge and the factor are exactly ``_exact_factor``'s; ``condition`` is exact
     where the bound exceeds max_condition / CONDITION_BOUND_MARGIN, else that upper bound."""
-    n_batch, n_cols = Gs.shape[0], Gs.shape[-1]
-    eye = jnp.broadcast_to(jnp.eye(n_cols, dtype=Gs.dtype), Gs.shape)
     chol = jnp.linalg.cholesky(Gs)  # NaN where Gs is not numerically positive definite
+    eye = jnp.broadcast_to(jnp.eye(Gs.shape[-1], dtype=Gs.dtype), Gs.shape)
     inverse = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)  # chol^-1
     bound = jax.lax.stop_gradient(
         jnp.max(jnp.sum(jnp.abs(Gs), axis=-1), axis=-1) * jnp.sum(inverse**2, axis=(-2, -1)))
     flagged = ~(bound <= max_condition / CONDITION_BOUND_MARGIN)  # NaN bound: flagged
-    n_few = min(EXACT_CONDITION_SUBSET, n_batch)
-    no_ridge = jnp.zeros(n_batch, Gs.dtype)
+    n_few, no_ridge = min(EXACT_CONDITION_SUBSET, len(Gs)), jnp.zeros(len(Gs), Gs.dtype)
 
     def few():  # eigenvalues of the (at most n_few) flagged matrices alone
         _, index = jax.lax.top_k(flagged.astype(Gs.dtype), n_few)
@@ -291,9 +283,8 @@ def solve_normal_equations(G, h, active=None, *, max_condition: float = DEFAULT_
     hs = jnp.where(live, h / scale, 0.0)
     if exact_condition:
         condition, ridge, L = _exact_factor(Gs, max_condition)
-    else:
-        batch = Gs.shape[:-2]
-        condition, ridge, L = (x.reshape(batch + x.shape[1:]) for x in
+    else:  # the screen runs on one flat batch axis
+        condition, ridge, L = (x.reshape(Gs.shape[:-2] + x.shape[1:]) for x in
                                _screened_factor(Gs.reshape((-1, n_cols, n_cols)), max_condition))
     y = jax.scipy.linalg.solve_triangular(L, hs[..., None], lower=True)
     cs = jax.scipy.linalg.solve_triangular(L, y, lower=True, trans="T")[..., 0]
@@ -504,14 +495,12 @@ def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -
     used = (data.train + data.heldout) > 0
     err = jnp.where(used, grid_values(F, sol.coef) - data.r, 0.0)
     ok = sol.ok & jnp.all(jnp.isfinite(err), axis=-1)
+    def total(per_cell):  # over the grid cells of each genome
+        return jnp.where(ok, jnp.sum(per_cell, axis=-1), INVALID_FITNESS)
+
     l1 = jnp.abs(err)
-    return GenomeErrors(
-        jnp.where(ok, jnp.sum(data.train * l1, axis=-1), INVALID_FITNESS),
-        jnp.where(ok, jnp.sum(data.heldout * l1, axis=-1), INVALID_FITNESS),
-        jnp.where(ok, jnp.sum(data.train * err**2, axis=-1), INVALID_FITNESS),
-        sol.coef,
-        ok,
-    )
+    return GenomeErrors(total(data.train * l1), total(data.heldout * l1), total(data.train * err**2),
+                        sol.coef, ok)
 
 
 def population_fitness(genes: Genes, data: FitData, n_active, max_condition: float):
