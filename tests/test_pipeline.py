@@ -37,3 +37,6 @@ def test_pipeline_rejects_bad_input_before_work(tmp_path):
         pipeline.run_pipeline(pipeline.PipelineConfig(terrain=str(tmp_path / "none.npy")), str(tmp_path / "o"))
     assert not (tmp_path / "o").exists()
     assert cli.main(["run", "--out", str(tmp_path / "o2"), "--terrain", str(tmp_path / "none.npy")]) == 2
+    # a bad feature list is refused before the sweep runs, not after it
+    assert cli.main(["run", "--out", str(tmp_path / "o3"), "--features", "k1,k4"]) == 2
+    assert not (tmp_path / "o3").exists()

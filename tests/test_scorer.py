@@ -216,6 +216,12 @@ def test_fit_and_score_runs_end_to_end(tmp_path, rng, monkeypatch):
     (tmp_path / "bad.json").write_text("{}")
     assert cli.main(["score", "--terrain", str(tmp_path / "t.npy"), "--scorer",
                      str(tmp_path / "bad.json"), "--out", str(tmp_path / "score2")]) == 2
+    # an off-terrain centre or a zero f is refused before the run folder is written
+    good = ["score", "--terrain", str(tmp_path / "t.npy"), "--scorer", str(tmp_path / "fit" / "scorer.json")]
+    assert cli.main(good + ["--out", str(tmp_path / "score3"), "--center", "5,5"]) == 2
+    assert cli.main(good + ["--out", str(tmp_path / "score3"), "--f", "0,0,0"]) == 2
+    assert not (tmp_path / "score3").exists()
+    assert cli.main(good + ["--out", str(tmp_path / "score3")]) == 0
 
 
 def test_primitive_ranking_detects_a_wrong_surface(rng):

@@ -220,7 +220,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default="runs/quick", help="run folder (default runs/quick)")
     parser.add_argument("--backend", choices=("auto", "c", "mjx", "warp"), default="auto",
                         help="trial backend: auto = MuJoCo C on CPU, MJX on a GPU")
-    parser.add_argument("--features", default="k1,k2,k3",
+    parser.add_argument("--features", type=_names, default=("k1", "k2", "k3"),
                         help="features of the decision surface: k1,k2 or k1,k2,k3")
     parser.add_argument("--terrain", default=None, help="terrain PATH.npy to score (default: checked-in mock-up)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
@@ -234,7 +234,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from foothold import pipeline
 
     config = pipeline.preset(args.preset)
-    changes = {"backend": args.backend, "features": tuple(s.strip() for s in args.features.split(","))}
+    changes = {"backend": args.backend, "features": args.features}
     if args.terrain is not None:
         changes["terrain"] = args.terrain
     summary = pipeline.run_pipeline(dataclasses.replace(config, **changes), args.out, resume=args.resume)

@@ -283,7 +283,7 @@ def collect_primitives(
     deterministic_xla = request_deterministic_xla()  # before resolve_backend starts JAX
     config = resolve_backend(config, backend)
     plan = plan_sweep(config)  # host-side, before any compilation
-    out = runs.prepare_run(out, config, kind="sweep", resume=resume)
+    out = runs.prepare_run(out, config, kind="sweep", resume=resume, refuse_rerun=True)
     run_batch = run_batch or trials.run_trials
 
     manifest = _new_manifest(config)

@@ -151,7 +151,8 @@ def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
-def _check_f(f, batch_shape: tuple[int, ...]) -> np.ndarray:
+def check_f(f, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
+    """Checks movement vectors ``f`` (batch_shape + (3,)): finite, non-zero; float32 copy."""
     arr = np.asarray(f, dtype=np.float64)
     if arr.shape != batch_shape + (3,):
         raise FeatureError(f"f must have shape {batch_shape + (3,)} (world-frame 3-vectors), "
@@ -172,7 +173,7 @@ def feature_maps(z, cell: float, f) -> FeatureMaps:
     if not _is_traced(z, cell, f):
         z = validate_heights(z, min_size=1)
         cell = validate_cell(cell)
-        f = _check_f(f, ())
+        f = check_f(f, ())
     return _feature_maps(jnp.asarray(z, jnp.float32), jnp.asarray(cell, jnp.float32),
                          jnp.asarray(f, jnp.float32))
 
@@ -192,7 +193,7 @@ def cell_features(z, cell: float, rc, f) -> jax.Array:
         if off.any():
             raise FeatureError(f"cell {rc[np.argwhere(off)[0][0]].tolist()} lies off the "
                                f"{z.shape} grid")
-        f = _check_f(f, (rc.shape[0],))
+        f = check_f(f, (rc.shape[0],))
     return _cell_features(jnp.asarray(z, jnp.float32), jnp.asarray(cell, jnp.float32),
                           jnp.asarray(rc, jnp.int32), jnp.asarray(f, jnp.float32))
 
@@ -222,7 +223,7 @@ def feature_maps_numpy(z: np.ndarray, cell: float, f) -> FeatureMaps:
     """
     z = validate_heights(z, min_size=1).astype(np.float64)
     cell = validate_cell(cell)
-    f = _check_f(f, ()).astype(np.float64)
+    f = check_f(f, ()).astype(np.float64)
     rows, cols = z.shape
     zp = np.pad(z, 1, mode="edge")
     ring = np.stack([zp[1 + dr: 1 + dr + rows, 1 + dc: 1 + dc + cols] for dr, dc in RING_OFFSETS])

@@ -58,9 +58,6 @@ def _presets() -> dict[str, PipelineConfig]:
     }
 
 
-PRESET_NAMES = ("quick", "paper", "gpu")
-
-
 def preset(name: str) -> PipelineConfig:
     presets = _presets()
     if name not in presets:
@@ -75,9 +72,16 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
     from foothold.terrain import load_terrain
 
     config = preset(config) if isinstance(config, str) else config
+    # Before JAX starts any backend (run metadata names the device): GPU sweeps reproducible.
+    collect.request_deterministic_xla()
+    # Every input is checked before the first stage runs, so a bad flag never costs a sweep.
     if not Path(config.terrain).exists():
         raise PipelineError(f"terrain {config.terrain} not found")
-    terrain = load_terrain(config.terrain)  # validates before anything compiles
+    terrain = load_terrain(config.terrain)
+    scorer.check_features(config.features)
+    if config.evolve is not None:
+        config.evolve.validate()
+    collect.preset(config.sweep)
     root = runs.prepare_run(out, config, kind="pipeline", resume=True)
     timings: dict[str, float] = {}
 

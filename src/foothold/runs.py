@@ -141,7 +141,8 @@ def run_metadata() -> dict[str, Any]:
     }
 
 
-def prepare_run(out: str | os.PathLike, config: Any, *, kind: str, resume: bool = False) -> Path:
+def prepare_run(out: str | os.PathLike, config: Any, *, kind: str, resume: bool = False,
+                refuse_rerun: bool = False) -> Path:
     """Creates (or, with ``resume``, reopens) a run folder and records config and metadata.
 
     A folder that already holds a run of another config is refused, so a rerun never mixes
@@ -157,14 +158,15 @@ def prepare_run(out: str | os.PathLike, config: Any, *, kind: str, resume: bool 
                 f"{out} already holds a {old.get('kind')!r} run with another config "
                 f"(hash {old.get('config_hash')} != {cfg['config_hash']}); choose a new --out"
             )
-        if not resume and kind in ("sweep",):
+        if not resume and refuse_rerun:
             raise RunError(f"{out} already holds this sweep; pass --resume to continue it")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg_path, cfg)
     meta_path = out / "meta.json"
     meta = run_metadata()
-    if meta_path.exists() and resume:
+    if meta_path.exists():
         old_meta = json.loads(meta_path.read_text())
-        meta["resumed_from"] = old_meta
+        meta["earlier_starts"] = [*old_meta.get("earlier_starts", []),
+                                  {k: old_meta.get(k) for k in ("started", "git_revision")}]
     atomic_write_json(meta_path, meta)
     return out

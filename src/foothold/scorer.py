@@ -45,6 +45,17 @@ class ScorerFormatError(ValueError):
     """A scorer file is malformed, of another format or version, or doesn't fit the query."""
 
 
+FEATURES = ("k1", "k2", "k3")  # the inputs a decision surface may take (K4 enters Q apart)
+
+
+def check_features(names) -> tuple[str, ...]:
+    """A non-empty subset of K1..K3 names, or ScorerFormatError."""
+    names = tuple(names)
+    if not names or not set(names) <= set(FEATURES) or len(set(names)) != len(names):
+        raise ScorerFormatError(f"features must be distinct names among {FEATURES}, got {names}")
+    return names
+
+
 class Assessment(NamedTuple):
     q: jax.Array  # (..., n, n) Q per cell (inf where P is undefined)
     verdict: jax.Array  # (..., n, n) int8, EXCLUSION codes
@@ -105,8 +116,7 @@ class Scorer:
         if len(self.features) != self.surface.n_features:
             raise ScorerFormatError(f"features {self.features} do not match the surface's "
                                     f"{self.surface.n_features} inputs")
-        if not set(self.features) <= {"k1", "k2", "k3"}:
-            raise ScorerFormatError(f"scorer features must be among k1, k2, k3, got {self.features}")
+        check_features(self.features)
         if not (np.isfinite(self.config.k) and self.config.k >= 0):
             raise ScorerFormatError(f"k must be finite and >= 0, got {self.config.k}")
 
@@ -270,8 +280,7 @@ def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = Tr
     """Fits a scorer on a dataset run and writes scorer.json, fit.json, pf.npz and Fig. 7."""
     from foothold import dataset, evolve, plots
 
-    if not set(config.features) <= {"k1", "k2", "k3"} or not config.features:
-        raise ScorerFormatError(f"--features must be among k1, k2, k3, got {config.features}")
+    check_features(config.features)
     if not 0 < config.threshold_quantile <= 1:
         raise ScorerFormatError(f"threshold_quantile must be in (0, 1], got {config.threshold_quantile}")
     evolve_config = _evolve_config(config).validate()
@@ -341,7 +350,12 @@ def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
     terrain = load_terrain(config.terrain)
     if config.leg not in robot.LEGS:
         raise ScorerFormatError(f"unknown leg {config.leg!r}; expected one of {robot.LEGS}")
-    f = np.asarray(config.f, dtype=np.float64)
+    f = features.check_f(config.f).astype(np.float64)  # FeatureError before anything is written
+    rows, cols = terrain.z.shape
+    cx, cy = config.center if config.center is not None else terrain.center
+    center_rc = terrain.cell_of(np.array([[cx, cy]]))
+    if ((center_rc < 0) | (center_rc >= np.array(terrain.z.shape))).any():
+        raise ScorerFormatError(f"centre ({cx}, {cy}) lies off the terrain")
     out = runs.prepare_run(out, config, kind="score")
     full = features.feature_maps(terrain.z, terrain.cell, f)
     K_full = np.stack([np.asarray(m) for m in full], axis=-1)
@@ -349,13 +363,6 @@ def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
     runs.atomic_write_bytes(out / "q_map.npy", _npy_bytes(whole.q[0]))
     runs.atomic_write_bytes(out / "verdict_map.npy", _npy_bytes(whole.verdict[0]))
 
-    ox, oy = terrain.origin
-    rows, cols = terrain.z.shape
-    cx, cy = config.center if config.center is not None else (ox + (cols - 1) * terrain.cell / 2,
-                                                              oy + (rows - 1) * terrain.cell / 2)
-    center_rc = np.array([[round((cy - oy) / terrain.cell), round((cx - ox) / terrain.cell)]])
-    if ((center_rc < 0) | (center_rc >= np.array(terrain.z.shape))).any():
-        raise ScorerFormatError(f"centre ({cx}, {cy}) lies off the terrain")
     K, k4 = local_maps(terrain.z, terrain.cell, center_rc, f[None])
     half = LOCAL_MAP // 2
     r_idx = np.clip(center_rc[0, 0] + np.arange(-half, half + 1), 0, rows - 1)

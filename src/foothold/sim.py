@@ -140,9 +140,9 @@ def build_model(world_shape: tuple[int, int], cell: float, origin: tuple[float, 
     return model
 
 
-def hfield_batch(heights: np.ndarray) -> np.ndarray:
-    """World heights ``(B, rows, cols)`` (m) -> normalised hfield data ``(B, rows * cols)``
-    float32 on the fixed vertical map; raises :class:`TerrainError` outside [Z_MIN, Z_MIN + Z_ELEVATION]."""
+def check_world_heights(heights: np.ndarray) -> np.ndarray:
+    """Checks world heights ``(B, rows, cols)`` (m) against the fixed vertical map; raises
+    :class:`TerrainError` for NaN/Inf or heights outside [Z_MIN, Z_MIN + Z_ELEVATION]."""
     z = np.asarray(heights)
     if z.ndim != 3:
         raise TerrainError(f"world heights must be (B, rows, cols), got shape {z.shape}")
@@ -152,6 +152,13 @@ def hfield_batch(heights: np.ndarray) -> np.ndarray:
     if lo < Z_MIN - 1e-7 or hi > Z_MIN + Z_ELEVATION + 1e-7:
         raise TerrainError(f"world heights [{lo:.4f}, {hi:.4f}] m fall outside the fixed hfield "
                            f"range [{Z_MIN}, {Z_MIN + Z_ELEVATION}] m")
+    return z
+
+
+def hfield_batch(heights: np.ndarray) -> np.ndarray:
+    """World heights ``(B, rows, cols)`` (m) -> normalised hfield data ``(B, rows * cols)``
+    float32 on the fixed vertical map (checked by :func:`check_world_heights`)."""
+    z = check_world_heights(heights)
     data = np.clip((z.astype(np.float64) - Z_MIN) / Z_ELEVATION, 0.0, 1.0).astype(np.float32)
     return data.reshape(z.shape[0], -1)
 

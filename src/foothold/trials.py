@@ -177,7 +177,7 @@ def validate_batch(batch: TrialBatch) -> TrialBatch:
     hi = np.array(WORLD_ORIGIN) + (np.array(WORLD_SHAPE[::-1]) - 1) * WORLD_CELL - FOOTHOLD_MARGIN
     if np.any(footholds < lo) or np.any(footholds > hi):
         raise TrialError(f"footholds must lie within x, y in [{lo[0]:.3f}, {hi[0]:.3f}] m")
-    sim.hfield_batch(heights)  # raises TerrainError for heights off the fixed hfield range
+    sim.check_world_heights(heights)  # TerrainError for heights off the fixed hfield range
     return TrialBatch(heights, footholds, direction / norm[:, None])
 
 
