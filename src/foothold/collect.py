@@ -21,6 +21,7 @@ the same bytes as an uninterrupted one; a folder holding another config is refus
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import time
@@ -217,8 +218,8 @@ def request_deterministic_xla() -> bool:
     return True
 
 
-def _new_manifest(config: SweepConfig) -> dict[str, Any]:
-    meta = runs.run_metadata()
+def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
+    """Manifest of a sweep; ``meta`` is the run folder's meta.json (versions, device, git)."""
     return {
         "format": dataset.DATASET_FORMAT,
         "kind": "primitive_sweep",
@@ -231,7 +232,7 @@ def _new_manifest(config: SweepConfig) -> dict[str, Any]:
         "config_hash": runs.config_hash(config),
         "seed": config.seed,
         "backend": config.trial.backend,
-        "dt": getattr(config.trial, "dt", None),
+        "dt": config.trial.dt,
         "versions": meta["versions"],
         "device": meta["device"],
         "git_revision": meta["git_revision"],
@@ -286,7 +287,7 @@ def collect_primitives(
     out = runs.prepare_run(out, config, kind="sweep", resume=resume, refuse_rerun=True)
     run_batch = run_batch or trials.run_trials
 
-    manifest = _new_manifest(config)
+    manifest = _new_manifest(config, json.loads((out / "meta.json").read_text()))
     manifest["xla_gpu_deterministic_ops"] = deterministic_xla
     manifest_path = out / dataset.MANIFEST_NAME
     if resume and manifest_path.exists():

@@ -208,7 +208,6 @@ class TrialPlan(NamedTuple):
     qpos0: np.ndarray  # (B, 25)
     reachable: np.ndarray  # (B, 6) IK flag over the whole trial
     marks: tuple[int, int, int, int]  # steps: start B, end B, start A, end A
-    trunk_z: np.ndarray  # (B,) commanded trunk centre height, world, m
     f: np.ndarray  # (B, 6, 3) m
 
 
@@ -270,8 +269,7 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     # of A: from the end of its reload to the end. Not from the touchdown itself: the servos
     # still lag the swing there (3.9 mm median foot motion on flat ground after touchdown).
     marks = (start["lift_a"] - 1, start["lower_a"] - 1, start["lift_b"] - 1, n_steps - 1)
-    return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=marks,
-                     trunk_z=trunk_z, f=f)
+    return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=marks, f=f)
 
 
 def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndarray) -> np.ndarray:
