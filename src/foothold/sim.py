@@ -283,6 +283,10 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     import jax.numpy as jnp
     from mujoco import mjx
 
+    from foothold import mjx_collision
+
+    if impl == "jax":
+        mjx_collision.install()  # MJX 3.17's sphere-hfield sign bug (foothold.mjx_collision)
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
     mx = mjx.put_model(hot, impl=impl)
