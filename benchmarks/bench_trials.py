@@ -52,8 +52,17 @@ def device_name(backend: str) -> str:
     return f"{d.platform}-{getattr(d, 'device_kind', '')}"
 
 
-def bench(backend: str, n_trials: int) -> dict:
-    config = trials.TrialConfig(backend=backend)
+def parse_overrides(text: str) -> dict:
+    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float)."""
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, value = item.split("=")
+        out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
+    return out
+
+
+def bench(backend: str, n_trials: int, overrides: dict | None = None) -> dict:
+    config = dataclasses.replace(trials.TrialConfig(backend=backend), **(overrides or {}))
     batch = trials.validate_batch(make_batch(n_trials))
     t0 = time.perf_counter()
     model = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim_config())
@@ -81,7 +90,7 @@ def bench(backend: str, n_trials: int) -> dict:
         # MuJoCo C compiles nothing at run time: its "compile" is the model build
         "compile_s": build_s if backend == "c" else first_s - run_s, "first_call_s": first_s,
         "run_s": run_s, "plan_s": plan_s, "trial_s": trial_s,
-        "env_steps_per_s": env_steps / run_s, "trials_per_s": n_trials / run_s,
+        "overrides": overrides or {}, "env_steps_per_s": env_steps / run_s, "trials_per_s": n_trials / run_s,
         "trials_per_s_end_to_end": n_trials / trial_s,
         "status_counts": {k: int((result.status == v).sum()) for k, v in trials.STATUS.items()},
         "config": dataclasses.asdict(config), "metadata": run_metadata(),
@@ -94,14 +103,17 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=None,
                         help="worlds per call (default: 256 for c, 64 for mjx)")
     parser.add_argument("--trials", type=int, default=None, help="alias of --batch")
+    parser.add_argument("--set", default="", metavar="NAME=VALUE,...",
+                        help="TrialConfig overrides, e.g. iterations=5 (named in the result file)")
     parser.add_argument("--name", default=None, help="result file name (no .json)")
     parser.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
     backends = ("c", "mjx") if args.backend == "all" else (args.backend,)
     for backend in backends:
         n = args.batch or args.trials or (256 if backend == "c" else 64)
-        report = bench(backend, n)
-        name = args.name or re.sub(r"[^A-Za-z0-9_.-]+", "-", f"trials_{backend}_{report['device']}_b{n}")
+        report = bench(backend, n, parse_overrides(args.set))
+        tag = "_" + args.set.replace("=", "").replace(",", "_") if args.set else ""
+        name = args.name or re.sub(r"[^A-Za-z0-9_.-]+", "-", f"trials_{backend}_{report['device']}_b{n}{tag}")
         path = Path(args.out_dir) / f"{name}{'' if len(backends) == 1 or args.name is None else '_' + backend}.json"
         atomic_write_json(path, report)
         print(json.dumps({k: v for k, v in report.items() if k not in ("config", "metadata")}))

@@ -14,14 +14,20 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy.stats import spearmanr
 
-from foothold import trials
-from foothold.runs import atomic_write_json, run_metadata
-from foothold.terrain import primitive_grid
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_trials import parse_overrides  # noqa: E402
+
+from foothold import trials  # noqa: E402
+from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
+from foothold.terrain import primitive_grid  # noqa: E402
 
 
 def hard_sample(n_trials: int = 64, seed: int = 7) -> trials.TrialBatch:
@@ -31,15 +37,6 @@ def hard_sample(n_trials: int = 64, seed: int = 7) -> trials.TrialBatch:
     offsets = rng.uniform(-0.02, 0.02, (n_trials, 6, 2))
     angle = np.radians(45.0 * rng.integers(0, 8, n_trials))
     return trials.primitive_batch(variants, offsets, np.stack([np.cos(angle), np.sin(angle)], 1))
-
-
-def parse_variant(text: str) -> dict:
-    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float)."""
-    out = {}
-    for item in filter(None, text.split(",")):
-        name, value = item.split("=")
-        out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
-    return out
 
 
 def compare(batch: trials.TrialBatch, overrides: dict) -> dict:
@@ -68,7 +65,7 @@ def main(argv=None):
     parser.add_argument("--out", default="benchmarks/results/mjx_parity_steep.json")
     args = parser.parse_args(argv)
     batch = hard_sample()
-    rows = [compare(batch, parse_variant(v)) for v in ["", *args.variant]]
+    rows = [compare(batch, parse_overrides(v)) for v in ["", *args.variant]]
     for row in rows:
         print(row)
     atomic_write_json(args.out, {"benchmark": "mjx_parity_steep", "trials": 64, "heights_m": [0.03, 0.04],

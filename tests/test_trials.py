@@ -157,17 +157,19 @@ def test_creep_is_small_against_the_spread_of_slippage():
 
 @pytest.mark.slow
 def test_mjx_agrees_with_mujoco_c():
-    """(c) on the first 64 trials of the acceptance sweep sample (all heights 0-4 cm). MJX worlds
-    that blow up on steep cells are flagged (fell) and left out; they must stay a minority."""
+    """(c) over the whole 280-trial acceptance sample (every primitive variant once, 0-4 cm):
+    rank agreement of per-foot slippage, and no MJX world falls where MuJoCo C's stands (with
+    foothold.mjx_collision; stock MJX 3.17 felled 29 of these worlds on steep cells)."""
     from scipy.stats import spearmanr
 
     sweep_sample = _acceptance_helpers()[1]
     _, batch = sweep_sample(280)
-    batch = trials.TrialBatch(*(np.asarray(x)[:64] for x in batch))
     c = trials.run_trials(batch, trials.TrialConfig(backend="c"))
     mjx = trials.run_trials(batch, trials.TrialConfig(backend="mjx"))
+    fell = trials.STATUS["fell"]
+    assert ((mjx.status == fell) & (c.status != fell)).sum() == 0
     ok = (c.status == 0) & (mjx.status == 0)
-    assert ok.sum() >= 0.8 * ok.size
+    assert ok.sum() >= 0.9 * ok.size
     a, b = c.slippage[ok], mjx.slippage[ok]
     assert spearmanr(a, b).statistic >= PARITY_SPEARMAN_MIN
     assert np.median(np.abs(a - b)) <= PARITY_MEDIAN_DIFF_MAX * np.median(a)

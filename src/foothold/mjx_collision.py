@@ -5,9 +5,10 @@ through ``_sphere_convex``. That function decides whether the sphere centre lies
 body with ``dot(pt, pt_normal) > 0``: it assumes the body's centroid is at the origin of its frame.
 Mesh geoms satisfy that; height-field prisms do not: they are built in the height field's frame,
 up to half the world away from its origin. Wherever the closest feature is a steep or side face,
-the sign then depends on where the prism lies, and a sphere 9 mm in front of a 4 cm step wall
-gets ``dist = -(9 mm + r)`` with the normal pointing into the wall (docs/design/physics.md §5).
-The foot is shot into the step; those were the MJX worlds that fell while MuJoCo C's did not.
+the sign then depends on where the prism lies: a sphere 3.8 mm into a steep face is reported
+19.6 mm deep (centre-to-face distance plus radius), and where the closest point lies on an edge
+the normal flips into the wall as well (docs/design/physics.md §5). The foot is shot off or into
+the step; those were the MJX worlds that fell at a touchdown while MuJoCo C's did not.
 
 :func:`install` replaces MJX's (HFIELD, SPHERE) entry by :func:`hfield_sphere`, which is MJX's
 own function with one change: the centre is inside the prism exactly when it lies behind every

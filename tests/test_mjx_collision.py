@@ -1,0 +1,100 @@
+"""The corrected MJX sphere-height-field collider against MuJoCo C (foothold.mjx_collision)."""
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from mujoco.mjx._src import collision_driver, smooth
+from mujoco.mjx._src.types import GeomType
+
+from foothold import mjx_collision
+
+RADIUS = 0.008
+KEY = (GeomType.HFIELD, GeomType.SPHERE)
+
+
+def _scene(sphere_x: float, wall_side: int) -> mujoco.MjModel:
+    """21 x 21 hfield over +-5 cm (5 mm cells), a 4 cm step rising between the vertices at
+    |x| = 2.5 and 3.0 cm on one side of the hfield's centre, and a free sphere beside the wall."""
+    xml = f"""<mujoco><asset><hfield name="h" nrow="21" ncol="21" size="0.05 0.05 0.04 0.01"/></asset>
+    <worldbody><geom type="hfield" hfield="h"/>
+    <body pos="{sphere_x} 0.001 0.0095"><freejoint/><geom type="sphere" size="{RADIUS}"/></body>
+    </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    x = np.linspace(-0.05, 0.05, 21)
+    step = (x >= 0.0299) if wall_side > 0 else (x <= -0.0299)
+    model.hfield_data[:] = np.broadcast_to(step.astype(np.float32), (21, 21)).ravel()
+    return model
+
+
+def _c_contacts(model):
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return np.array([c.dist for c in data.contact]), np.array([c.frame[:3] for c in data.contact])
+
+
+def _mjx_contacts(model):
+    mx = mjx.put_model(model)
+
+    @jax.jit
+    def contacts(m):
+        d = smooth.kinematics(m, mjx.make_data(m))
+        return collision_driver.collision(m, d)._impl.contact
+
+    con = contacts(mx)
+    dist, frame = np.asarray(con.dist), np.asarray(con.frame)[:, 0]
+    hit = dist < 0
+    return dist[hit], frame[hit]
+
+
+@pytest.fixture
+def stock_collider(monkeypatch):
+    """MJX's own sphere-hfield function, whatever an earlier test installed."""
+    from mujoco.mjx._src import collision_convex
+
+    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, collision_convex.hfield_sphere)
+
+
+@pytest.fixture
+def fixed_collider(monkeypatch):
+    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, mjx_collision.hfield_sphere)
+
+
+# sphere 3.8 mm into a wall facing -x at x > 0 (the case MJX 3.17 gets wrong), the mirror case
+# at x < 0, and a graze (0.5 mm) that both get right
+CASES = [(0.022, +1), (-0.022, -1), (0.0186, +1)]
+
+
+@pytest.mark.parametrize("sphere_x, wall_side", CASES)
+def test_fixed_collider_matches_mujoco_c_beside_a_steep_wall(fixed_collider, sphere_x, wall_side):
+    model = _scene(sphere_x, wall_side)
+    c_dist, c_normal = _c_contacts(model)
+    m_dist, m_normal = _mjx_contacts(model)
+    assert len(c_dist) and len(m_dist)
+    assert -RADIUS < c_dist.min() < 0
+    assert abs(m_dist.min() - c_dist.min()) < 2e-4  # depth within 0.2 mm
+    deepest_c, deepest_m = c_normal[c_dist.argmin()], m_normal[m_dist.argmin()]
+    assert deepest_c[0] * wall_side < -0.9  # pushes the sphere away from the wall
+    assert deepest_m @ deepest_c > 0.95
+
+
+def test_stock_mjx_shoots_the_sphere_into_a_wall_away_from_the_origin(stock_collider):
+    """Documents the defect the module corrects: for the prism at x > 0, stock MJX 3.17 takes
+    the sphere centre (in front of the wall) for inside the prism and reports 3.8 mm of
+    penetration as 19.6 mm, more than the radius."""
+    model = _scene(*CASES[0])
+    c_dist, _ = _c_contacts(model)
+    m_dist, _ = _mjx_contacts(model)
+    assert c_dist.min() > -0.005
+    assert m_dist.min() < -RADIUS
+
+
+def test_install_is_idempotent_and_guarded(monkeypatch):
+    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, collision_driver._COLLISION_FUNC[KEY])
+    mjx_collision.install()
+    mjx_collision.install()
+    assert mjx_collision.installed()
+    monkeypatch.setattr(mjx_collision, "AUDITED_MJX", "0.0.0")
+    with pytest.raises(RuntimeError, match="corrects mujoco-mjx 0.0.0"):
+        mjx_collision.install()
