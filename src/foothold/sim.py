@@ -61,6 +61,8 @@ class SimConfig:
     impratio: float = 10.0
     iterations: int = 10
     ls_iterations: int = 5
+    tolerance: float = 1e-8  # solver stop on relative cost improvement (MuJoCo's default)
+    joint_limits: bool = True  # False drops the 18 joint-limit rows from the constraint problem
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
@@ -69,6 +71,8 @@ class SimConfig:
             raise ValueError(f"cone must be 'pyramidal' or 'elliptic', got {self.cone!r}")
         if self.friction <= 0 or self.impratio < 1:
             raise ValueError("friction must be > 0 and impratio >= 1")
+        if not (self.iterations >= 1 and self.ls_iterations >= 1 and 0 <= self.tolerance < 1):
+            raise ValueError("iterations and ls_iterations must be >= 1 and tolerance in [0, 1)")
         if self.solref[0] < 2 * self.dt:
             raise ValueError(f"solref time constant {self.solref[0]} s is below 2 dt = {2 * self.dt} s")
 
@@ -113,6 +117,9 @@ def build_spec(world_shape: tuple[int, int], cell: float, origin: tuple[float, f
     spec.option.impratio = config.impratio
     spec.option.iterations = config.iterations
     spec.option.ls_iterations = config.ls_iterations
+    spec.option.tolerance = config.tolerance
+    if not config.joint_limits:
+        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_LIMIT
     flat = Terrain(z=np.zeros((rows, cols), np.float32), cell=cell, origin=origin)
     hf = to_hfield(flat, z_min=Z_MIN, elevation=Z_ELEVATION, base=HFIELD_BASE)
     asset = spec.add_hfield()

@@ -81,6 +81,8 @@ class TrialConfig:
     impratio: float = sim.SimConfig.impratio
     iterations: int = sim.SimConfig.iterations
     ls_iterations: int = sim.SimConfig.ls_iterations
+    tolerance: float = sim.SimConfig.tolerance
+    joint_limits: bool = sim.SimConfig.joint_limits
     backend: str = "auto"
 
     def __post_init__(self):
@@ -98,7 +100,8 @@ class TrialConfig:
     def sim_config(self) -> sim.SimConfig:
         return sim.SimConfig(dt=self.dt, friction=self.friction, solref=tuple(self.solref),
                              solimp=tuple(self.solimp), cone=self.cone, impratio=self.impratio,
-                             iterations=self.iterations, ls_iterations=self.ls_iterations)
+                             iterations=self.iterations, ls_iterations=self.ls_iterations,
+                             tolerance=self.tolerance, joint_limits=self.joint_limits)
 
     def phase_steps(self) -> dict[str, int]:
         """Steps per phase, in order."""
