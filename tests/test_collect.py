@@ -174,6 +174,25 @@ def test_changed_config_refuses_to_resume(clean_tiny, tmp_path):
     assert shard_bytes(out) == before
 
 
+def test_resume_refuses_shards_of_another_engine_revision(clean_tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(clean_tiny, out)
+    manifest = dataset.read_manifest(out)
+    assert manifest["engine"] == sim.ENGINES["c"]
+    manifest["engine"] = "mujoco-c/old"
+    (out / dataset.MANIFEST_NAME).write_text(json.dumps(manifest))
+    before = shard_bytes(out)
+    with pytest.raises(runs.RunError, match="engine 'mujoco-c/old'"):
+        collect.collect_primitives(TINY, out, resume=True, progress=False, figures=False)
+    assert shard_bytes(out) == before
+    del manifest["engine"]  # a manifest from before the field: MuJoCo C shards still resume
+    (out / dataset.MANIFEST_NAME).write_text(json.dumps(manifest))
+    collect.collect_primitives(TINY, out, resume=True, progress=False, figures=False)
+    assert shard_bytes(out) == shard_bytes(clean_tiny)
+
+
 def test_injected_nan_is_flagged_counted_and_isolated(clean_tiny, tmp_path):
     """A NaN initial velocity in one world of shard 0 marks that trial non-finite; the other
     trials of the batch keep exactly the values of the clean run."""

@@ -232,6 +232,7 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
         "config_hash": runs.config_hash(config),
         "seed": config.seed,
         "backend": config.trial.backend,
+        "engine": sim.ENGINES[config.trial.backend],
         "dt": config.trial.dt,
         "versions": meta["versions"],
         "device": meta["device"],
@@ -294,6 +295,11 @@ def collect_primitives(
         old = dataset.read_manifest(out)
         if old.get("config_hash") != manifest["config_hash"]:
             raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {manifest['config_hash']}")
+        # manifests older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not
+        old_engine = old.get("engine", sim.ENGINES["c"] if old.get("backend") == "c" else "mjx-jax (stock collider)")
+        if old_engine != manifest["engine"]:
+            raise runs.RunError(f"{out}: its shards came from engine {old_engine!r}, this run uses "
+                                f"{manifest['engine']!r}; start a new sweep folder")
         manifest["shards"] = _kept_records(out, old)
         kept = {r["name"] for r in manifest["shards"]}
         manifest["timing"] = {k: v for k, v in old.get("timing", {}).items() if k in kept}

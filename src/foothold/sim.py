@@ -43,6 +43,9 @@ Z_ELEVATION = 0.10  # m, so world heights span [-0.05, 0.05]
 HFIELD_BASE = 0.02  # m, depth of the hfield box below Z_MIN
 MJX_CPU_CHUNK = 64  # XLA:CPU hangs on vmapped MJX batches of 128 or more
 BACKENDS = ("auto", "c", "mjx", "warp")
+# What produced the contacts, per resolved backend. Recorded in sweep manifests; a sweep refuses
+# to resume across a change (MJX-JAX results changed with foothold.mjx_collision).
+ENGINES = {"c": "mujoco-c", "mjx": "mjx-jax+foothold.mjx_collision/1", "warp": "mjx-warp"}
 
 
 class BackendError(ValueError):
