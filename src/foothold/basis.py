@@ -65,6 +65,18 @@ class Genes(NamedTuple):
     b: jax.Array  # (..., m, d) float, >= 0
 
 
+def normalise(K, low, high):
+    """Features K (..., d) mapped from [low, high] to [-1, 1] per feature (any array type)."""
+    return 2.0 * (K - low) / (high - low) - 1.0
+
+
+def within_bounds(K, low, high, tolerance: float = 0.0):
+    """True where every feature of K (..., d) lies in [low, high] widened by ``tolerance`` of
+    the range on each side. Pure jnp: jittable, in the dtype of its inputs."""
+    span = high - low
+    return jnp.all((K >= low - tolerance * span) & (K <= high + tolerance * span), axis=-1)
+
+
 class FeatureBounds(NamedTuple):
     """Per-feature range seen in learning (K1, K2 in m; K3 in rad); maps K to [-1, 1]."""
 
@@ -81,16 +93,12 @@ class FeatureBounds(NamedTuple):
         return cls(low=low - pad, high=high + pad)
 
     def normalise(self, K):
-        low = jnp.asarray(self.low, dtype=K.dtype)
-        high = jnp.asarray(self.high, dtype=K.dtype)
-        return 2.0 * (K - low) / (high - low) - 1.0
+        return normalise(K, jnp.asarray(self.low, dtype=K.dtype), jnp.asarray(self.high, dtype=K.dtype))
 
     def contains(self, K, *, tolerance: float = 0.0):
         """True where every feature of K lies inside the learned bounds (K: (..., d))."""
-        span = np.asarray(self.high) - np.asarray(self.low)
-        low = jnp.asarray(self.low - tolerance * span, dtype=K.dtype)
-        high = jnp.asarray(self.high + tolerance * span, dtype=K.dtype)
-        return jnp.all((K >= low) & (K <= high), axis=-1)
+        return within_bounds(K, jnp.asarray(self.low, dtype=K.dtype),
+                             jnp.asarray(self.high, dtype=K.dtype), tolerance)
 
 
 def validate_genes(genes: Genes, d: int | None = None) -> Genes:
@@ -360,7 +368,7 @@ def least_squares(V, r, *, max_condition: float = DEFAULT_MAX_CONDITION) -> Leas
 def surface_values(genes: Genes, coef, low, high, K):
     """P(K) (6) for raw features K (..., d): normalise by the learned bounds, then V c.
     Pure jnp in the dtype of K, so a jitted caller (the gait) can use it in float32."""
-    Kn = 2.0 * (K - low) / (high - low) - 1.0
+    Kn = normalise(K, low, high)
     flat = Kn.reshape(-1, Kn.shape[-1])
     return (design_matrix(genes, flat) @ coef).reshape(K.shape[:-1])
 
@@ -457,7 +465,7 @@ def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: 
     d = len(pf.edges)
     n_levels = max(len(e) - 1 for e in pf.edges)
     levels = np.stack([
-        np.pad(2.0 * (lv - bounds.low[j]) / (bounds.high[j] - bounds.low[j]) - 1.0,
+        np.pad(normalise(lv, bounds.low[j], bounds.high[j]),
                (0, n_levels - len(lv)), mode="edge")
         for j, lv in enumerate(pf.levels)
     ])

@@ -89,7 +89,8 @@ SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
     "f": ("m", "(N, 3) desired foot movement"),
 }
 
-STATUS_NONFINITE = 1  # mirrors foothold.trials.STATUS["nonfinite"]; checked in tests
+# Per-foot trial status codes (foothold.trials sets them; every reader filters on STATUS["ok"]).
+STATUS = {"ok": 0, "nonfinite": 1, "fell": 2, "unreachable": 3}
 _FLOAT_RESULT_FIELDS = ("p_start", "p_end", "f", "slippage", "features")
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import io
 import json
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -276,12 +275,10 @@ class EvolveResult(NamedTuple):
 
 def _save_checkpoint(path: Path, state, chunk: int, history: np.ndarray, tag: str) -> None:
     leaves = jax.tree_util.tree_leaves(state)
-    buf = io.BytesIO()
-    np.savez(
-        buf, meta=np.array(json.dumps({"chunk": chunk, "tag": tag, "n_leaves": len(leaves)})),
+    runs.atomic_write_npz(
+        path, meta=np.array(json.dumps({"chunk": chunk, "tag": tag, "n_leaves": len(leaves)})),
         history=history, **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)},
     )
-    runs.atomic_write_bytes(path, buf.getvalue())
 
 
 def _load_checkpoint(path: Path, template, tag: str):

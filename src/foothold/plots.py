@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from foothold import runs  # noqa: E402
+from foothold.dataset import STATUS  # noqa: E402
 
 # --- terrain: height maps, K1-K3 maps, primitive gallery -----------------------------------
 
@@ -106,10 +107,8 @@ def terrain_report(terrain, out_dir: str | os.PathLike, f=(1.0, 0.0, 0.0)) -> li
     maps = {k: np.asarray(v) for k, v in feature_maps(terrain.z, terrain.cell, f)._asdict().items()}
     terrain_map(terrain, out / "terrain.png")
     feature_map_figure(terrain, maps, f, out / "features.png")
-    buf = io.BytesIO()
-    np.savez_compressed(buf, f=np.asarray(f, np.float32), cell=terrain.cell,
-                        origin=np.asarray(terrain.origin), **maps)
-    runs.atomic_write_bytes(out / "features.npz", buf.getvalue())
+    runs.atomic_write_npz(out / "features.npz", compressed=True, f=np.asarray(f, np.float32),
+                          cell=terrain.cell, origin=np.asarray(terrain.origin), **maps)
     return [str(out / name) for name in ("terrain.png", "features.png", "features.npz")]
 
 
@@ -167,7 +166,7 @@ def primitive_gallery(path: str | os.PathLike, *, height: float = 0.03, rotation
 
 def _ok_samples(samples: Mapping[str, np.ndarray]) -> np.ndarray:
     """Mask of usable samples: status ok and finite K1, K2 and slippage."""
-    ok = np.asarray(samples["status"]) == 0
+    ok = np.asarray(samples["status"]) == STATUS["ok"]
     for name in ("k1", "k2", "slippage"):
         ok &= np.isfinite(np.asarray(samples[name]))
     return ok
@@ -313,7 +312,7 @@ def local_map_assessment(heights, cell: float, q, verdict, best_rc, path: str | 
     fig = plt.figure(figsize=(8, 6))
     ax = fig.add_subplot(projection="3d")
     ax.plot_surface(X, Y, Z, color="0.8", alpha=0.5, linewidth=0)
-    ok = verdict == 0
+    ok = verdict == list(names).index("ok")
     finite_q = q[ok & np.isfinite(q)]
     if finite_q.size:
         span = max(np.ptp(finite_q), 1e-9)

@@ -75,6 +75,17 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(to_jsonable(obj), indent=2, sort_keys=True) + "\n").encode())
 
 
+def atomic_write_npz(path: str | os.PathLike, *, compressed: bool = False, **arrays: Any) -> None:
+    """Writes an ``.npz`` of ``arrays`` atomically (assembled in memory, then one replace)."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def atomic_savefig(fig: Any, path: str | os.PathLike, **kwargs: Any) -> None:
     """Saves a matplotlib figure atomically (format from the suffix)."""
     import io

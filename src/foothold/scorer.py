@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from foothold import runs
-from foothold.basis import DecisionSurface, Genes, surface_values
+from foothold.dataset import STATUS
+from foothold.basis import DecisionSurface, Genes, surface_values, within_bounds
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
 LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)
@@ -74,8 +75,7 @@ def assess_local_maps(surface: tuple, features, k4, reachable, *, k: float, q_th
     n_rows, n_cols = features.shape[-3:-1]
     p = surface_values(genes, coef, low, high, features)
     q = p + k * k4
-    span = high - low
-    inside = jnp.all((features >= low - tolerance * span) & (features <= high + tolerance * span), axis=-1)
+    inside = within_bounds(features, low, high, tolerance)
     finite = jnp.isfinite(q) & jnp.all(jnp.isfinite(features), axis=-1)
     reachable = jnp.broadcast_to(reachable, q.shape)
     verdict = jnp.where(
@@ -271,7 +271,7 @@ def samples_matrix(samples, features: tuple[str, ...]):
     missing = [name for name in (*features, "slippage", "status") if name not in samples]
     if missing:
         raise ScorerFormatError(f"samples lack fields {missing}")
-    ok = np.asarray(samples["status"]) == 0
+    ok = np.asarray(samples["status"]) == STATUS["ok"]
     K = np.stack([np.asarray(samples[name], np.float64)[ok] for name in features], axis=1)
     return K, np.asarray(samples["slippage"], np.float64)[ok]
 
@@ -294,10 +294,8 @@ def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = Tr
     threshold = float(np.quantile(pf.mean, config.threshold_quantile))
     scorer = Scorer(surface, ScorerConfig(k=config.k, q_threshold=threshold), tuple(config.features))
     scorer.save(out / "scorer.json")
-    buf = io.BytesIO()
-    np.savez(buf, centers=pf.centers, mean=pf.mean, count=pf.count, index=pf.index,
-             **{f"edges_{j}": e for j, e in enumerate(pf.edges)})
-    runs.atomic_write_bytes(out / "pf.npz", buf.getvalue())
+    runs.atomic_write_npz(out / "pf.npz", centers=pf.centers, mean=pf.mean, count=pf.count,
+                          index=pf.index, **{f"edges_{j}": e for j, e in enumerate(pf.edges)})
     report = {"surface": surface.metadata, "q_threshold": threshold, "features": list(config.features)}
     if "kind" in samples and "height" in samples:
         report["primitive_ranking"] = primitive_ranking(scorer, samples)
@@ -313,7 +311,7 @@ def primitive_ranking(scorer: Scorer, samples, *, flat_k2: float = 1e-4) -> dict
     from foothold.terrain import PRIMITIVES
 
     K, _ = samples_matrix(samples, ("k1", "k2", "k3"))
-    ok = np.asarray(samples["status"]) == 0
+    ok = np.asarray(samples["status"]) == STATUS["ok"]
     kind = np.asarray(samples["kind"])[ok]
     columns = [("k1", "k2", "k3").index(name) for name in scorer.features]
     p = scorer.surface.predict(K[:, columns])

@@ -28,6 +28,15 @@ import numpy as np
 DEFAULT_CELL = 0.005  # m, the paper's 5 mm x 5 mm grid map
 
 
+def cell_of(xy, origin: tuple[float, float], cell: float) -> np.ndarray:
+    """Nearest (row, col) of world points ``xy[..., 2]`` on a grid whose cell (0, 0) is centred
+    at ``origin`` (not clipped)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    col = np.rint((xy[..., 0] - origin[0]) / cell)
+    row = np.rint((xy[..., 1] - origin[1]) / cell)
+    return np.stack([row, col], axis=-1).astype(np.int64)
+
+
 class TerrainError(ValueError):
     """A terrain (or its parameters) is malformed: NaN/Inf heights, bad shape, bad cell size..."""
 
@@ -104,10 +113,7 @@ class Terrain:
 
     def cell_of(self, xy) -> np.ndarray:
         """Nearest (row, col) of world points ``xy[..., 2]`` (not clipped)."""
-        xy = np.asarray(xy, dtype=np.float64)
-        col = np.rint((xy[..., 0] - self.origin[0]) / self.cell)
-        row = np.rint((xy[..., 1] - self.origin[1]) / self.cell)
-        return np.stack([row, col], axis=-1).astype(np.int64)
+        return cell_of(xy, self.origin, self.cell)
 
     def xy_of(self, rc) -> np.ndarray:
         """World (x, y) of cell centres ``rc[..., 2]`` = (row, col)."""

@@ -48,8 +48,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from foothold import robot, sim
+from foothold.dataset import STATUS
+from foothold.terrain import cell_of as terrain_cell_of
 
-STATUS = {"ok": 0, "nonfinite": 1, "fell": 2, "unreachable": 3}
 WORLD_CELL = 0.005  # m
 WORLD_SHAPE = (85, 85)  # (rows, cols): 0.42 x 0.42 m
 WORLD_ORIGIN = (-0.21, -0.21)  # m, world xy of cell (0, 0); the nominal trunk stands at (0, 0)
@@ -134,11 +135,8 @@ def nominal_world_footholds() -> np.ndarray:
 
 
 def world_xy_to_rc(xy: np.ndarray) -> np.ndarray:
-    """Nearest (row, col) cells of world points xy (..., 2)."""
-    xy = np.asarray(xy, np.float64)
-    col = np.rint((xy[..., 0] - WORLD_ORIGIN[0]) / WORLD_CELL)
-    row = np.rint((xy[..., 1] - WORLD_ORIGIN[1]) / WORLD_CELL)
-    return np.stack([row, col], axis=-1).astype(np.int64)
+    """Nearest (row, col) cells of world points xy (..., 2) on the trial world grid."""
+    return terrain_cell_of(xy, WORLD_ORIGIN, WORLD_CELL)
 
 
 def primitive_batch(variants: Sequence[tuple[str, float, float]], offsets, directions) -> TrialBatch:
