@@ -34,11 +34,14 @@ def _c_contacts(model):
     return np.array([c.dist for c in data.contact]), np.array([c.frame[:3] for c in data.contact])
 
 
-def _mjx_contacts(model):
+def _mjx_contacts(model, contacts: int | None = None):
     mx = mjx.put_model(model)
+    contacts_per_foot = contacts
 
     @jax.jit
     def contacts(m):
+        if contacts_per_foot is not None:
+            mjx_collision.install(contacts_per_foot)
         d = smooth.kinematics(m, mjx.make_data(m))
         return collision_driver.collision(m, d)._impl.contact
 
@@ -90,11 +93,24 @@ def test_stock_mjx_shoots_the_sphere_into_a_wall_away_from_the_origin(stock_coll
     assert m_dist.min() < -RADIUS
 
 
+@pytest.mark.parametrize("sphere_x, wall_side", CASES[:2])
+def test_two_contact_collider_keeps_the_deepest_contact(monkeypatch, sphere_x, wall_side):
+    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, collision_driver._COLLISION_FUNC[KEY])
+    model = _scene(sphere_x, wall_side)
+    c_dist, c_normal = _c_contacts(model)
+    m_dist, m_normal = _mjx_contacts(model, contacts=2)
+    assert 1 <= len(m_dist) <= 2
+    assert abs(m_dist.min() - c_dist.min()) < 2e-4
+    assert m_normal[m_dist.argmin()] @ c_normal[c_dist.argmin()] > 0.95
+
+
 def test_install_is_idempotent_and_guarded(monkeypatch):
     monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, collision_driver._COLLISION_FUNC[KEY])
     mjx_collision.install()
     mjx_collision.install()
     assert mjx_collision.installed()
+    with pytest.raises(ValueError, match="contacts per foot"):
+        mjx_collision.install(3)
     monkeypatch.setattr(mjx_collision, "AUDITED_MJX", "0.0.0")
     with pytest.raises(RuntimeError, match="corrects mujoco-mjx 0.0.0"):
         mjx_collision.install()

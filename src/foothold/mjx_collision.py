@@ -72,30 +72,51 @@ def _sphere_prism(sphere, convex):
     return dist, convex.mat @ pos + convex.pos, convex.mat @ n
 
 
-@collision_convex.collider(ncon=4)
-def hfield_sphere(h, s, subgrid_size):
-    """MJX's ``hfield_sphere`` over :func:`_sphere_prism` (same manifold, same outputs)."""
-    rbound = jp.max(s.size)
-    dist, pos, n = collision_convex._hfield_collision(_sphere_prism, h, s, rbound, subgrid_size)
+def _make_hfield_sphere(ncon: int):
+    @collision_convex.collider(ncon=ncon)
+    def hfield_sphere(h, s, subgrid_size):
+        """MJX's ``hfield_sphere`` over :func:`_sphere_prism`. ``ncon`` 4: MJX's own manifold
+        of four points among the prism contacts within 1 mm of the deepest; 2: the deepest and,
+        of those within 1 mm of it, the one farthest from it (a foot in a groove or against a
+        step keeps both walls)."""
+        rbound = jp.max(s.size)
+        dist, pos, n = collision_convex._hfield_collision(_sphere_prism, h, s, rbound, subgrid_size)
 
-    n_mean = jp.mean(n, axis=0)
-    mask = dist < jp.minimum(0, dist.min() + 1e-3)
-    idx = collision_convex._manifold_points(pos, mask, n_mean)
-    dist, pos, n = dist[idx], pos[idx], n[idx]
-    unique = jp.tril(idx == idx[:, None]).sum(axis=1) == 1
-    dist = jp.where(unique, dist, 1)
+        n_mean = jp.mean(n, axis=0)
+        mask = dist < jp.minimum(0, dist.min() + 1e-3)
+        if ncon == 4:
+            idx = collision_convex._manifold_points(pos, mask, n_mean)
+        else:
+            deepest = dist.argmin()
+            farthest = jp.where(mask, jp.sum((pos - pos[deepest]) ** 2, axis=1), -1.0).argmax()
+            idx = jp.array([deepest, farthest])
+        dist, pos, n = dist[idx], pos[idx], n[idx]
+        unique = jp.tril(idx == idx[:, None]).sum(axis=1) == 1
+        dist = jp.where(unique, dist, 1)
 
-    pos = jax.vmap(lambda p: h.mat @ p + h.pos)(pos)
-    n = jax.vmap(lambda n: h.mat @ n)(n)
-    return dist, pos, jax.vmap(math.make_frame)(n)
+        pos = jax.vmap(lambda p: h.mat @ p + h.pos)(pos)
+        n = jax.vmap(lambda n: h.mat @ n)(n)
+        return dist, pos, jax.vmap(math.make_frame)(n)
+
+    return hfield_sphere
 
 
-def install() -> None:
-    """Routes MJX's sphere-height-field pairs to :func:`hfield_sphere` (idempotent).
+# Contacts per sphere-hfield pair -> collider. 4 is MJX's count; 2 halves the contact rows of the
+# constraint problem (docs/design/physics.md §6).
+COLLIDERS = {4: _make_hfield_sphere(4), 2: _make_hfield_sphere(2)}
+hfield_sphere = COLLIDERS[4]
 
-    Call before tracing an MJX step; functions traced earlier keep the collider they were traced
-    with. Refuses an MJX release other than the audited one, whose private functions may differ.
+
+def install(contacts: int = 4) -> None:
+    """Routes MJX's sphere-height-field pairs to the corrected collider with ``contacts`` points
+    per pair (idempotent).
+
+    MJX reads the table while tracing a step: call it inside the function being traced (or just
+    before tracing it); functions traced earlier keep the collider they were traced with.
+    Refuses an MJX release other than the audited one, whose private functions may differ.
     """
+    if contacts not in COLLIDERS:
+        raise ValueError(f"contacts per foot must be one of {sorted(COLLIDERS)}, got {contacts}")
     from importlib.metadata import version
 
     found = version("mujoco-mjx")
@@ -104,8 +125,8 @@ def install() -> None:
             f"foothold.mjx_collision corrects mujoco-mjx {AUDITED_MJX}; found {found}. "
             "Check whether collision_convex._sphere_convex still assumes a centred body, "
             "then update AUDITED_MJX.")
-    collision_driver._COLLISION_FUNC[(GeomType.HFIELD, GeomType.SPHERE)] = hfield_sphere
+    collision_driver._COLLISION_FUNC[(GeomType.HFIELD, GeomType.SPHERE)] = COLLIDERS[contacts]
 
 
-def installed() -> bool:
-    return collision_driver._COLLISION_FUNC.get((GeomType.HFIELD, GeomType.SPHERE)) is hfield_sphere
+def installed(contacts: int = 4) -> bool:
+    return collision_driver._COLLISION_FUNC.get((GeomType.HFIELD, GeomType.SPHERE)) is COLLIDERS[contacts]

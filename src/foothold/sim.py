@@ -66,6 +66,7 @@ class SimConfig:
     ls_iterations: int = 5
     tolerance: float = 1e-8  # solver stop on relative cost improvement (MuJoCo's default)
     joint_limits: bool = True  # False drops the 18 joint-limit rows from the constraint problem
+    mjx_contacts: int = 4  # contacts per foot in MJX-JAX (4 or 2, foothold.mjx_collision); C: its own
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
@@ -76,6 +77,8 @@ class SimConfig:
             raise ValueError("friction must be > 0 and impratio >= 1")
         if not (self.iterations >= 1 and self.ls_iterations >= 1 and 0 <= self.tolerance < 1):
             raise ValueError("iterations and ls_iterations must be >= 1 and tolerance in [0, 1)")
+        if self.mjx_contacts not in (2, 4):
+            raise ValueError(f"mjx_contacts must be 2 or 4, got {self.mjx_contacts}")
         if self.solref[0] < 2 * self.dt:
             raise ValueError(f"solref time constant {self.solref[0]} s is below 2 dt = {2 * self.dt} s")
 
@@ -184,9 +187,11 @@ def foot_sensor_slices(model: mujoco.MjModel) -> np.ndarray:
 
 
 def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0: np.ndarray,
-             ctrl: np.ndarray, marks: tuple[int, ...], backend: str = "auto") -> Recording:
+             ctrl: np.ndarray, marks: tuple[int, ...], backend: str = "auto", *,
+             mjx_contacts: int = SimConfig.mjx_contacts) -> Recording:
     """Rolls out ``B`` worlds: hfield data ``(B, nhfield)``, initial ``qpos0 (B, nq)``,
-    ``qvel0 (B, nv)``, joint targets ``ctrl (B, T, nu)``; records at step indices ``marks``."""
+    ``qvel0 (B, nv)``, joint targets ``ctrl (B, T, nu)``; records at step indices ``marks``.
+    ``mjx_contacts``: contacts per foot-terrain pair in MJX-JAX (MuJoCo C keeps its own)."""
     backend = resolve_backend(backend)
     ctrl = np.asarray(ctrl, np.float32)
     n_world, n_steps, _ = ctrl.shape
@@ -197,7 +202,8 @@ def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0
         raise ValueError(f"hfield data must be ({n_world}, {model.nhfielddata}), got {hfield.shape}")
     if backend == "c":
         return _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks)
-    return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl="jax" if backend == "mjx" else "warp")
+    return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl="jax" if backend == "mjx" else "warp",
+                         contacts=mjx_contacts)
 
 
 # --- MuJoCo C --------------------------------------------------------------------------------
@@ -264,13 +270,13 @@ def _upright(quat):
 
 # --- MJX -------------------------------------------------------------------------------------
 
-def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str) -> Recording:
+def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4) -> Recording:
     import jax
 
     n_world, n_steps, _ = ctrl.shape
     on_cpu = jax.default_backend() == "cpu"
     chunk = min(n_world, MJX_CPU_CHUNK) if on_cpu else n_world
-    runner = _mjx_runner(model, n_steps, marks, chunk, impl)
+    runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts)
     parts = []
     for start in _chunks(n_world, chunk, "MJX rollout"):
         idx = np.arange(start, start + chunk).clip(max=n_world - 1)  # pad with the last world
@@ -284,9 +290,9 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str) -> Record
 _RUNNERS: dict = {}
 
 
-def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str):
-    """Jitted batched rollout for one (model, shape) signature, compiled once per process."""
-    key = (id(model), n_steps, marks, batch, impl)
+def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4):
+    """Jitted batched rollout for one (model, shape, collider) signature, compiled once per process."""
+    key = (id(model), n_steps, marks, batch, impl, contacts)
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
@@ -296,7 +302,7 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     from foothold import mjx_collision
 
     if impl == "jax":
-        mjx_collision.install()  # MJX 3.17's sphere-hfield sign bug (foothold.mjx_collision)
+        mjx_collision.install(contacts)  # checks the MJX release before anything is traced
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
     mx = mjx.put_model(hot, impl=impl)
@@ -333,6 +339,8 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
     @jax.jit
     def run(hfield_data, qpos0, qvel0, ctrl):
+        if impl == "jax":  # MJX reads its collider table while tracing: set ours for this runner
+            mjx_collision.install(contacts)
         # one Model whose hfield_data carries the batch axis; every other leaf is shared
         return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
