@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from foothold import trials
+from foothold import robot, trials
 from foothold.runs import atomic_write_json
 from foothold.terrain import primitive_grid
 
@@ -35,15 +35,26 @@ def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
     return variants, trials.primitive_batch(variants, offsets, directions)
 
 
-def classify(variants, result):
+# A cell whose 8 neighbours stand on average more than half a foot radius above it
+# (K1 <= -8 r / 2 = -32 mm): the paper's "deep depressions", which it finds "not good for foot
+# support", apart from the holes it finds best (Fig. 7 and its discussion). Fixed from the foot's
+# size, not fitted; the split was made after seeing that the deepest quartile of the K1 < -2 mm
+# class (mostly step bases, where the 8 mm sphere perches on the edge above a 5 mm cell) carried
+# that class's tail (docs/design/physics.md §5).
+DEEP_K1 = -8 * robot.FOOT_RADIUS / 2
+
+
+def classify(variants, result, *, split_deep: bool = True):
     """Terrain class of each foot from its foothold features: 'flat' (K2 < 1 mm), 'hole'
-    (K1 < -2 mm), 'peak/edge' (K1 > 2 mm), 'slope away' / 'slope into' (K1 ~ 0, K2 > 1 mm,
-    K3 below / above pi/2)."""
+    (K1 < -2 mm; 'deep depression' for K1 <= DEEP_K1 when ``split_deep``), 'peak/edge'
+    (K1 > 2 mm), 'slope away' / 'slope into' (K1 ~ 0, K2 > 1 mm, K3 below / above pi/2)."""
     k1, k2, k3 = (result.features[..., i] for i in range(3))
     cls = np.full(k1.shape, "slope into", dtype=object)
     cls[k3 < np.pi / 2 - 0.05] = "slope away"
     cls[k1 > 0.002] = "peak/edge"
     cls[k1 < -0.002] = "hole"
+    if split_deep:
+        cls[k1 <= DEEP_K1] = "deep depression"
     cls[k2 < 0.001] = "flat"
     return cls
 
@@ -51,6 +62,7 @@ def classify(variants, result):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=280)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the trial sample")
     parser.add_argument("--mjx", action="store_true", help="also run (c) on the first --mjx-trials")
     parser.add_argument("--mjx-trials", type=int, default=64)
     parser.add_argument("--friction", type=float, default=None)
@@ -65,7 +77,7 @@ def main(argv=None):
         config = dataclasses.replace(config, dt=args.dt)
     if args.solref_time is not None:
         config = dataclasses.replace(config, solref=(args.solref_time, 1.0))
-    variants, batch = sweep_sample(args.trials)
+    variants, batch = sweep_sample(args.trials, seed=args.seed)
     t0 = time.perf_counter()
     moving = trials.run_trials(batch, config)
     still = trials.run_trials(batch, dataclasses.replace(config, step_length=0.0))
@@ -75,7 +87,7 @@ def main(argv=None):
     creep = np.linalg.norm(still.p_end - still.p_start, axis=-1)[ok] * 1e3
     p10, p90 = np.percentile(disp_moving, [10, 90])
     report = {
-        "config": dataclasses.asdict(config), "trials": args.trials, "feet_ok": int(ok.sum()),
+        "config": dataclasses.asdict(config), "trials": args.trials, "seed": args.seed, "feet_ok": int(ok.sum()),
         "status_counts": {k: int((moving.status == v).sum()) for k, v in trials.STATUS.items()},
         "wall_s": wall,
         "a_median_creep_mm": float(np.median(creep)),
@@ -83,12 +95,15 @@ def main(argv=None):
         "a_slip_p10_mm": float(p10), "a_slip_p90_mm": float(p90),
         "a_spread_over_creep": float((p90 - p10) / np.median(creep)),
     }
-    cls = classify(variants, moving)
-    report["b_slippage_by_class"] = {
-        c: {"n": int(((cls == c) & ok).sum()),
-            "median": float(np.median(moving.slippage[(cls == c) & ok])),
-            "p90": float(np.percentile(moving.slippage[(cls == c) & ok], 90))}
-        for c in ("flat", "hole", "slope into", "slope away", "peak/edge") if ((cls == c) & ok).any()}
+    def by_class(cls):
+        return {c: {"n": int(((cls == c) & ok).sum()),
+                    "median": float(np.median(moving.slippage[(cls == c) & ok])),
+                    "p90": float(np.percentile(moving.slippage[(cls == c) & ok], 90))}
+                for c in ("flat", "hole", "deep depression", "slope into", "slope away", "peak/edge")
+                if ((cls == c) & ok).any()}
+
+    report["b_slippage_by_class"] = by_class(classify(variants, moving))
+    report["b_slippage_by_class_unsplit"] = by_class(classify(variants, moving, split_deep=False))
     kinds = np.array([v[0] for v in variants])
     report["b_slippage_by_kind"] = {
         k: {"median": float(np.median(moving.slippage[kinds == k][ok[kinds == k]])),

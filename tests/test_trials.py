@@ -138,8 +138,9 @@ def test_primitive_batch_places_six_copies():
 
 @pytest.mark.slow
 def test_creep_is_small_against_the_spread_of_slippage():
-    """(a) no-motion creep median x 5 <= p90 - p10 of slip under motion, (b) peaks/edges slip
-    more than holes and flat cells (benchmarks/trial_acceptance.py reports the full numbers)."""
+    """(a) no-motion creep median x 5 <= p90 - p10 of slip under motion, (b) peaks/edges and
+    slopes facing away from f slip more than holes and flat cells, with deep depressions apart
+    from holes (benchmarks/trial_acceptance.py reports the full numbers)."""
     classify, sweep_sample = _acceptance_helpers()
     variants, batch = sweep_sample(140, seed=1)
     config = trials.TrialConfig(backend="c")
@@ -151,8 +152,9 @@ def test_creep_is_small_against_the_spread_of_slippage():
     p10, p90 = np.percentile(slip_mm, [10, 90])
     assert p90 - p10 >= 5 * np.median(creep_mm)
     cls = classify(variants, moving)
-    p90_of = {c: np.percentile(moving.slippage[(cls == c) & ok], 90) for c in ("flat", "hole", "peak/edge")}
-    assert p90_of["peak/edge"] > p90_of["hole"] > p90_of["flat"]
+    p90_of = {c: np.percentile(moving.slippage[(cls == c) & ok], 90)
+              for c in ("flat", "hole", "slope away", "peak/edge")}
+    assert min(p90_of["peak/edge"], p90_of["slope away"]) > p90_of["hole"] > p90_of["flat"]
 
 
 @pytest.mark.slow
