@@ -61,7 +61,7 @@ def parse_overrides(text: str) -> dict:
     return out
 
 
-def bench(backend: str, n_trials: int, overrides: dict | None = None) -> dict:
+def bench(backend: str, n_trials: int, overrides: dict | None = None, end_to_end: bool = True) -> dict:
     config = dataclasses.replace(trials.TrialConfig(backend=backend), **(overrides or {}))
     batch = trials.validate_batch(make_batch(n_trials))
     t0 = time.perf_counter()
@@ -79,9 +79,11 @@ def bench(backend: str, n_trials: int, overrides: dict | None = None) -> dict:
         sim.simulate(model, hfield, plan.qpos0, qvel0, plan.ctrl, plan.marks, backend=backend)
         timings.append(time.perf_counter() - t0)
     first_s, run_s = timings
-    t0 = time.perf_counter()
-    result = trials.run_trials(batch, config)
-    trial_s = time.perf_counter() - t0
+    trial_s, result = None, None
+    if end_to_end:
+        t0 = time.perf_counter()
+        result = trials.run_trials(batch, config)
+        trial_s = time.perf_counter() - t0
     steps = plan.ctrl.shape[1]
     env_steps = n_trials * steps
     return {
@@ -91,8 +93,8 @@ def bench(backend: str, n_trials: int, overrides: dict | None = None) -> dict:
         "compile_s": build_s if backend == "c" else first_s - run_s, "first_call_s": first_s,
         "run_s": run_s, "plan_s": plan_s, "trial_s": trial_s,
         "overrides": overrides or {}, "env_steps_per_s": env_steps / run_s, "trials_per_s": n_trials / run_s,
-        "trials_per_s_end_to_end": n_trials / trial_s,
-        "status_counts": {k: int((result.status == v).sum()) for k, v in trials.STATUS.items()},
+        "trials_per_s_end_to_end": None if trial_s is None else n_trials / trial_s,
+        "status_counts": None if result is None else {k: int((result.status == v).sum()) for k, v in trials.STATUS.items()},
         "config": dataclasses.asdict(config), "metadata": run_metadata(),
     }
 
@@ -105,13 +107,15 @@ def main(argv=None) -> int:
     parser.add_argument("--trials", type=int, default=None, help="alias of --batch")
     parser.add_argument("--set", default="", metavar="NAME=VALUE,...",
                         help="TrialConfig overrides, e.g. iterations=5 (named in the result file)")
+    parser.add_argument("--physics-only", action="store_true",
+                        help="skip the end-to-end run_trials pass (saves a third of the time)")
     parser.add_argument("--name", default=None, help="result file name (no .json)")
     parser.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
     backends = ("c", "mjx") if args.backend == "all" else (args.backend,)
     for backend in backends:
         n = args.batch or args.trials or (256 if backend == "c" else 64)
-        report = bench(backend, n, parse_overrides(args.set))
+        report = bench(backend, n, parse_overrides(args.set), end_to_end=not args.physics_only)
         tag = "_" + args.set.replace("=", "").replace(",", "_") if args.set else ""
         name = args.name or re.sub(r"[^A-Za-z0-9_.-]+", "-", f"trials_{backend}_{report['device']}_b{n}{tag}")
         path = Path(args.out_dir) / f"{name}{'' if len(backends) == 1 or args.name is None else '_' + backend}.json"
