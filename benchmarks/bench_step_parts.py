@@ -48,6 +48,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--contacts", type=int, default=4, help="contacts per foot (4 or 2)")
+    parser.add_argument("--collider", default="prisms", help="prisms (MJX's, fixed) or surface")
     parser.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
 
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
     from mujoco import mjx
     from mujoco.mjx._src import collision_driver, smooth
 
-    mjx_collision.install()
+    mjx_collision.install(args.contacts, args.collider)
     config = trials.TrialConfig(backend="mjx")
     batch = trials.validate_batch(make_batch(args.batch))
     model = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim_config())
@@ -95,11 +97,13 @@ def main(argv=None) -> int:
     # make_data inside each call is part of every row; the step row is the throughput ceiling of
     # one step from a fresh Data (no warm start), the collision share is its fraction
     report = {"benchmark": "step_parts", "device": device_name("mjx"), "batch": args.batch,
+              "contacts": args.contacts, "collider": args.collider,
               "repeats": args.repeats, "parts": parts,
               "collision_share_of_step": (parts["kinematics_collision"]["per_call_s"]
                                           - parts["kinematics"]["per_call_s"]) / parts["step"]["per_call_s"],
               "metadata": run_metadata()}
-    name = re.sub(r"[^A-Za-z0-9_.-]+", "-", f"step_parts_{report['device']}_b{args.batch}")
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "-", f"step_parts_{report['device']}_b{args.batch}"
+                  + ("" if (args.contacts, args.collider) == (4, "prisms") else f"_{args.collider}{args.contacts}"))
     path = Path(args.out_dir) / f"{name}.json"
     atomic_write_json(path, report)
     print(json.dumps({k: v for k, v in report.items() if k != "metadata"}))

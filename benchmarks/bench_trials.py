@@ -57,7 +57,10 @@ def parse_overrides(text: str) -> dict:
     out = {}
     for item in filter(None, text.split(",")):
         name, value = item.split("=")
-        out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
+        try:
+            out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
+        except ValueError:
+            out[name] = value  # a word, e.g. mjx_collider=surface
     return out
 
 

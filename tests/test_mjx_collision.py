@@ -59,9 +59,10 @@ def stock_collider(monkeypatch):
     monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, collision_convex.hfield_sphere)
 
 
-@pytest.fixture
-def fixed_collider(monkeypatch):
-    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, mjx_collision.hfield_sphere)
+@pytest.fixture(params=["prisms", "surface"])
+def fixed_collider(monkeypatch, request):
+    """The corrected prism collider and the triangle ("surface") one, four contacts each."""
+    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, mjx_collision._TABLES[request.param][4])
 
 
 # sphere 3.8 mm into a wall facing -x at x > 0 (the case MJX 3.17 gets wrong), the mirror case
@@ -111,6 +112,32 @@ def test_install_is_idempotent_and_guarded(monkeypatch):
     assert mjx_collision.installed()
     with pytest.raises(ValueError, match="contacts per foot"):
         mjx_collision.install(3)
+    with pytest.raises(ValueError, match="collider must be"):
+        mjx_collision.install(4, "mesh")
+    mjx_collision.install(2, "surface")
+    assert mjx_collision.installed(2, "surface") and not mjx_collision.installed()
     monkeypatch.setattr(mjx_collision, "AUDITED_MJX", "0.0.0")
     with pytest.raises(RuntimeError, match="corrects mujoco-mjx 0.0.0"):
         mjx_collision.install()
+
+
+def test_closest_point_on_triangle_against_dense_sampling():
+    """The branch-free Ericson routine of the surface collider: the distance it finds is the
+    minimum over a dense barycentric sampling of the triangle (to the sampling's resolution),
+    and its point lies on the triangle."""
+    rng = np.random.default_rng(3)
+    u, v = np.meshgrid(np.linspace(0, 1, 201), np.linspace(0, 1, 201))
+    keep = u + v <= 1
+    u, v = u[keep], v[keep]
+    fn = jax.jit(jax.vmap(mjx_collision._closest_point_on_triangle))
+    tri = rng.normal(size=(200, 3, 3))
+    p = rng.normal(size=(200, 3)) * 2
+    pt, inside = map(np.asarray, fn(p, tri[:, 0], tri[:, 1], tri[:, 2]))
+    samples = tri[:, None, 0] + u[None, :, None] * (tri[:, None, 1] - tri[:, None, 0]) \
+        + v[None, :, None] * (tri[:, None, 2] - tri[:, None, 0])
+    brute = np.linalg.norm(samples - p[:, None], axis=-1).min(axis=1)
+    found = np.linalg.norm(pt - p, axis=-1)
+    edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=-1).max(axis=1)
+    assert np.all(found <= brute + 1e-5)
+    assert np.all(found >= brute - edge / 200 - 1e-5)
+    assert inside.any() and (~inside).any()

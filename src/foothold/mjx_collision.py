@@ -107,9 +107,116 @@ COLLIDERS = {4: _make_hfield_sphere(4), 2: _make_hfield_sphere(2)}
 hfield_sphere = COLLIDERS[4]
 
 
-def install(contacts: int = 4) -> None:
+# --- a cheaper variant: the sphere against the top triangles only ------------------------------
+
+def _closest_point_on_triangle(p, a, b, c):
+    """Closest point to ``p`` on triangle (a, b, c) and whether it lies inside the triangle
+    (not on an edge or vertex); Ericson, Real-Time Collision Detection, 5.1.5, branch-free."""
+    ab, ac = b - a, c - a
+    ap, bp, cp = p - a, p - b, p - c
+    d1, d2 = ab @ ap, ac @ ap
+    d3, d4 = ab @ bp, ac @ bp
+    d5, d6 = ab @ cp, ac @ cp
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+
+    def safe(num, den):
+        return num / jp.where(jp.abs(den) > 1e-12, den, 1.0)
+
+    denom = va + vb + vc
+    inside_pt = a + ab * safe(vb, denom) + ac * safe(vc, denom)
+    bc_pt = b + (c - b) * safe(d4 - d3, (d4 - d3) + (d5 - d6))
+    ac_pt = a + ac * safe(d2, d2 - d6)
+    ab_pt = a + ab * safe(d1, d1 - d3)
+    # Ericson's regions in order of precedence, applied last to first
+    pt, inside = inside_pt, jp.bool_(True)
+    for cond, q in (((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), bc_pt),
+                    ((vb <= 0) & (d2 >= 0) & (d6 <= 0), ac_pt),
+                    ((d6 >= 0) & (d5 <= d6), c),
+                    ((vc <= 0) & (d1 >= 0) & (d3 <= 0), ab_pt),
+                    ((d3 >= 0) & (d4 <= d3), b),
+                    ((d1 <= 0) & (d2 <= 0), a)):
+        pt = jp.where(cond, q, pt)
+        inside = inside & ~cond
+    return pt, inside
+
+
+def _sphere_surface(h, s, subgrid_size):
+    """Sphere against the two top triangles of every cell of MJX's sub-grid (height-field
+    frame). The height field's surface is the union of these triangles, so the closest point
+    on them is the closest surface point; the prism sides MJX and MuJoCo C also test are
+    inside the terrain except at its border. Returns (dist, pos, normal) per triangle,
+    normal from the terrain to the sphere."""
+    centre = h.mat.T @ (s.pos - h.pos)
+    radius = s.size[0]
+    dx = 2.0 * h.size[0] / (h.ncol - 1)
+    dy = 2.0 * h.size[1] / (h.nrow - 1)
+    cmin = jp.floor((centre[0] - radius + h.size[0]) / dx)
+    cmin = jp.clip(cmin, -(h.ncol - 1), h.ncol - 1).astype(int)
+    rmin = jp.floor((centre[1] - radius + h.size[1]) / dy)
+    rmin = jp.clip(rmin, -(h.nrow - 1), h.nrow - 1).astype(int)
+    rs = jp.repeat(jp.arange(subgrid_size[1]), subgrid_size[0])
+    cs = jp.tile(jp.arange(subgrid_size[0]), subgrid_size[1])
+
+    def vertex(ci, ri):
+        return jp.array([dx * ci - h.size[0], dy * ri - h.size[1], h.data[ci, ri] * h.size[2]])
+
+    @jax.vmap
+    def cell(r, c):
+        ri = jp.clip(rmin + r, 0, h.nrow - 2)
+        ci = jp.clip(cmin + c, 0, h.ncol - 2)
+        p1, p2 = vertex(ci, ri), vertex(ci + 1, ri + 1)
+        # MJX's split of a cell: (p1, p2, (ci, ri + 1)) and (p1, (ci + 1, ri), p2)
+        return jp.stack([jp.stack([p1, p2, vertex(ci, ri + 1)]), jp.stack([p1, vertex(ci + 1, ri), p2])])
+
+    tri = cell(rs, cs).reshape(-1, 3, 3)
+
+    @jax.vmap
+    def collide(t):
+        a, b, c = t
+        n_tri = jp.cross(b - a, c - a)
+        n_tri = n_tri * jp.sign(n_tri[2]) / jp.maximum(jp.linalg.norm(n_tri), 1e-12)  # upward
+        pt, inside = _closest_point_on_triangle(centre, a, b, c)
+        n, d = math.normalize_with_norm(centre - pt)
+        below = inside & (jp.dot(centre - a, n_tri) < 0)  # centre under the surface
+        n = jp.where(below | (d < 1e-6) | (n[2] < 1e-6), n_tri, n)
+        d = jp.where(below, -d, d)
+        dist = d - radius
+        pos = 0.5 * (pt + centre - n * radius)
+        return dist, pos, n
+
+    return collide(tri)
+
+
+def _make_hfield_sphere_surface(ncon: int):
+    @collision_convex.collider(ncon=ncon)
+    def hfield_sphere_surface(h, s, subgrid_size):
+        """:func:`_sphere_surface` with the same contact selection as :func:`hfield_sphere`."""
+        dist, pos, n = _sphere_surface(h, s, subgrid_size)
+        mask = dist < jp.minimum(0, dist.min() + 1e-3)
+        if ncon == 4:
+            idx = collision_convex._manifold_points(pos, mask, jp.mean(n, axis=0))
+        else:
+            deepest = dist.argmin()
+            farthest = jp.where(mask, jp.sum((pos - pos[deepest]) ** 2, axis=1), -1.0).argmax()
+            idx = jp.array([deepest, farthest])
+        dist, pos, n = dist[idx], pos[idx], n[idx]
+        unique = jp.tril(idx == idx[:, None]).sum(axis=1) == 1
+        dist = jp.where(unique, dist, 1)
+        pos = jax.vmap(lambda p: h.mat @ p + h.pos)(pos)
+        n = jax.vmap(lambda n: h.mat @ n)(n)
+        return dist, pos, jax.vmap(math.make_frame)(n)
+
+    return hfield_sphere_surface
+
+
+SURFACE_COLLIDERS = {4: _make_hfield_sphere_surface(4), 2: _make_hfield_sphere_surface(2)}
+_TABLES = {"prisms": COLLIDERS, "surface": SURFACE_COLLIDERS}
+
+
+def install(contacts: int = 4, collider: str = "prisms") -> None:
     """Routes MJX's sphere-height-field pairs to the corrected collider with ``contacts`` points
-    per pair (idempotent).
+    per pair (idempotent): ``collider`` "prisms" is MJX's prism-by-prism test with the inside
+    fix, "surface" the sphere against the top triangles only (:func:`_sphere_surface`).
 
     MJX reads the table while tracing a step: call it inside the function being traced (or just
     before tracing it); functions traced earlier keep the collider they were traced with.
@@ -117,6 +224,8 @@ def install(contacts: int = 4) -> None:
     """
     if contacts not in COLLIDERS:
         raise ValueError(f"contacts per foot must be one of {sorted(COLLIDERS)}, got {contacts}")
+    if collider not in _TABLES:
+        raise ValueError(f"collider must be one of {sorted(_TABLES)}, got {collider!r}")
     from importlib.metadata import version
 
     found = version("mujoco-mjx")
@@ -125,8 +234,8 @@ def install(contacts: int = 4) -> None:
             f"foothold.mjx_collision corrects mujoco-mjx {AUDITED_MJX}; found {found}. "
             "Check whether collision_convex._sphere_convex still assumes a centred body, "
             "then update AUDITED_MJX.")
-    collision_driver._COLLISION_FUNC[(GeomType.HFIELD, GeomType.SPHERE)] = COLLIDERS[contacts]
+    collision_driver._COLLISION_FUNC[(GeomType.HFIELD, GeomType.SPHERE)] = _TABLES[collider][contacts]
 
 
-def installed(contacts: int = 4) -> bool:
-    return collision_driver._COLLISION_FUNC.get((GeomType.HFIELD, GeomType.SPHERE)) is COLLIDERS[contacts]
+def installed(contacts: int = 4, collider: str = "prisms") -> bool:
+    return collision_driver._COLLISION_FUNC.get((GeomType.HFIELD, GeomType.SPHERE)) is _TABLES[collider][contacts]

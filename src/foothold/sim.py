@@ -42,6 +42,7 @@ Z_MIN = -0.05  # m, lowest height any trial world may hold
 Z_ELEVATION = 0.10  # m, so world heights span [-0.05, 0.05]
 HFIELD_BASE = 0.02  # m, depth of the hfield box below Z_MIN
 MJX_CPU_CHUNK = 64  # XLA:CPU hangs on vmapped MJX batches of 128 or more
+MJX_CPU_CHUNK_SURFACE = 32  # ... and with the "surface" collider already at 64 (32 runs)
 BACKENDS = ("auto", "c", "mjx", "warp")
 # What produced the contacts, per resolved backend. Recorded in sweep manifests; a sweep refuses
 # to resume across a change (MJX-JAX results changed with foothold.mjx_collision).
@@ -67,6 +68,7 @@ class SimConfig:
     tolerance: float = 1e-8  # solver stop on relative cost improvement (MuJoCo's default)
     joint_limits: bool = True  # False drops the 18 joint-limit rows from the constraint problem
     mjx_contacts: int = 4  # contacts per foot in MJX-JAX (4 or 2, foothold.mjx_collision); C: its own
+    mjx_collider: str = "prisms"  # MJX-JAX sphere-hfield test: "prisms" (MJX's, fixed) or "surface"
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
@@ -79,6 +81,8 @@ class SimConfig:
             raise ValueError("iterations and ls_iterations must be >= 1 and tolerance in [0, 1)")
         if self.mjx_contacts not in (2, 4):
             raise ValueError(f"mjx_contacts must be 2 or 4, got {self.mjx_contacts}")
+        if self.mjx_collider not in ("prisms", "surface"):
+            raise ValueError(f"mjx_collider must be 'prisms' or 'surface', got {self.mjx_collider!r}")
         if self.solref[0] < 2 * self.dt:
             raise ValueError(f"solref time constant {self.solref[0]} s is below 2 dt = {2 * self.dt} s")
 
@@ -188,10 +192,12 @@ def foot_sensor_slices(model: mujoco.MjModel) -> np.ndarray:
 
 def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0: np.ndarray,
              ctrl: np.ndarray, marks: tuple[int, ...], backend: str = "auto", *,
-             mjx_contacts: int = SimConfig.mjx_contacts) -> Recording:
+             mjx_contacts: int = SimConfig.mjx_contacts,
+             mjx_collider: str = SimConfig.mjx_collider) -> Recording:
     """Rolls out ``B`` worlds: hfield data ``(B, nhfield)``, initial ``qpos0 (B, nq)``,
     ``qvel0 (B, nv)``, joint targets ``ctrl (B, T, nu)``; records at step indices ``marks``.
-    ``mjx_contacts``: contacts per foot-terrain pair in MJX-JAX (MuJoCo C keeps its own)."""
+    ``mjx_contacts``, ``mjx_collider``: contacts per foot-terrain pair and the sphere-hfield test
+    in MJX-JAX (foothold.mjx_collision; MuJoCo C keeps its own)."""
     backend = resolve_backend(backend)
     ctrl = np.asarray(ctrl, np.float32)
     n_world, n_steps, _ = ctrl.shape
@@ -203,7 +209,7 @@ def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0
     if backend == "c":
         return _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks)
     return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl="jax" if backend == "mjx" else "warp",
-                         contacts=mjx_contacts)
+                         contacts=mjx_contacts, collider=mjx_collider)
 
 
 # --- MuJoCo C --------------------------------------------------------------------------------
@@ -270,13 +276,15 @@ def _upright(quat):
 
 # --- MJX -------------------------------------------------------------------------------------
 
-def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4) -> Recording:
+def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
+                  collider: str = "prisms") -> Recording:
     import jax
 
     n_world, n_steps, _ = ctrl.shape
     on_cpu = jax.default_backend() == "cpu"
-    chunk = min(n_world, MJX_CPU_CHUNK) if on_cpu else n_world
-    runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts)
+    cpu_chunk = MJX_CPU_CHUNK_SURFACE if collider == "surface" else MJX_CPU_CHUNK
+    chunk = min(n_world, cpu_chunk) if on_cpu else n_world
+    runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider)
     parts = []
     for start in _chunks(n_world, chunk, "MJX rollout"):
         idx = np.arange(start, start + chunk).clip(max=n_world - 1)  # pad with the last world
@@ -290,9 +298,10 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
 _RUNNERS: dict = {}
 
 
-def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4):
+def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
+                collider: str = "prisms"):
     """Jitted batched rollout for one (model, shape, collider) signature, compiled once per process."""
-    key = (id(model), n_steps, marks, batch, impl, contacts)
+    key = (id(model), n_steps, marks, batch, impl, contacts, collider)
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
@@ -302,7 +311,7 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     from foothold import mjx_collision
 
     if impl == "jax":
-        mjx_collision.install(contacts)  # checks the MJX release before anything is traced
+        mjx_collision.install(contacts, collider)  # checks the MJX release before any tracing
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
     mx = mjx.put_model(hot, impl=impl)
@@ -340,7 +349,7 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     @jax.jit
     def run(hfield_data, qpos0, qvel0, ctrl):
         if impl == "jax":  # MJX reads its collider table while tracing: set ours for this runner
-            mjx_collision.install(contacts)
+            mjx_collision.install(contacts, collider)
         # one Model whose hfield_data carries the batch axis; every other leaf is shared
         return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 

@@ -85,6 +85,7 @@ class TrialConfig:
     tolerance: float = sim.SimConfig.tolerance
     joint_limits: bool = sim.SimConfig.joint_limits
     mjx_contacts: int = sim.SimConfig.mjx_contacts
+    mjx_collider: str = sim.SimConfig.mjx_collider
     backend: str = "auto"
 
     def __post_init__(self):
@@ -104,7 +105,7 @@ class TrialConfig:
                              solimp=tuple(self.solimp), cone=self.cone, impratio=self.impratio,
                              iterations=self.iterations, ls_iterations=self.ls_iterations,
                              tolerance=self.tolerance, joint_limits=self.joint_limits,
-                             mjx_contacts=self.mjx_contacts)
+                             mjx_contacts=self.mjx_contacts, mjx_collider=self.mjx_collider)
 
     def phase_steps(self) -> dict[str, int]:
         """Steps per phase, in order."""
@@ -301,7 +302,8 @@ def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
     backend = sim.resolve_backend(config.backend)
     plan = plan_trials(batch, config)
     rec = sim.simulate(model, sim.hfield_batch(batch.heights), plan.qpos0, qvel0, plan.ctrl,
-                       plan.marks, backend=backend, mjx_contacts=config.mjx_contacts)
+                       plan.marks, backend=backend, mjx_contacts=config.mjx_contacts,
+                       mjx_collider=config.mjx_collider)
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])[None, :, None]
     p_start = np.where(in_a, rec.feet[:, 2], rec.feet[:, 0]).astype(np.float64)
     p_end = np.where(in_a, rec.feet[:, 3], rec.feet[:, 1]).astype(np.float64)
