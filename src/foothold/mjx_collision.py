@@ -81,24 +81,28 @@ def _make_hfield_sphere(ncon: int):
         step keeps both walls)."""
         rbound = jp.max(s.size)
         dist, pos, n = collision_convex._hfield_collision(_sphere_prism, h, s, rbound, subgrid_size)
-
-        n_mean = jp.mean(n, axis=0)
-        mask = dist < jp.minimum(0, dist.min() + 1e-3)
-        if ncon == 4:
-            idx = collision_convex._manifold_points(pos, mask, n_mean)
-        else:
-            deepest = dist.argmin()
-            farthest = jp.where(mask, jp.sum((pos - pos[deepest]) ** 2, axis=1), -1.0).argmax()
-            idx = jp.array([deepest, farthest])
-        dist, pos, n = dist[idx], pos[idx], n[idx]
-        unique = jp.tril(idx == idx[:, None]).sum(axis=1) == 1
-        dist = jp.where(unique, dist, 1)
-
-        pos = jax.vmap(lambda p: h.mat @ p + h.pos)(pos)
-        n = jax.vmap(lambda n: h.mat @ n)(n)
-        return dist, pos, jax.vmap(math.make_frame)(n)
+        return _select_contacts(h, dist, pos, n, ncon)
 
     return hfield_sphere
+
+
+def _select_contacts(h, dist, pos, n, ncon: int):
+    """MJX's contact selection of ``hfield_sphere`` over candidate contacts in the height-field
+    frame (4: its manifold of four points within 1 mm of the deepest; 2: the deepest and the
+    farthest from it within 1 mm), duplicates disabled, then back to the world frame."""
+    mask = dist < jp.minimum(0, dist.min() + 1e-3)
+    if ncon == 4:
+        idx = collision_convex._manifold_points(pos, mask, jp.mean(n, axis=0))
+    else:
+        deepest = dist.argmin()
+        farthest = jp.where(mask, jp.sum((pos - pos[deepest]) ** 2, axis=1), -1.0).argmax()
+        idx = jp.array([deepest, farthest])
+    dist, pos, n = dist[idx], pos[idx], n[idx]
+    unique = jp.tril(idx == idx[:, None]).sum(axis=1) == 1
+    dist = jp.where(unique, dist, 1)
+    pos = jax.vmap(lambda p: h.mat @ p + h.pos)(pos)
+    n = jax.vmap(lambda n: h.mat @ n)(n)
+    return dist, pos, jax.vmap(math.make_frame)(n)
 
 
 # Contacts per sphere-hfield pair -> collider. 4 is MJX's count; 2 halves the contact rows of the
@@ -192,19 +196,7 @@ def _make_hfield_sphere_surface(ncon: int):
     def hfield_sphere_surface(h, s, subgrid_size):
         """:func:`_sphere_surface` with the same contact selection as :func:`hfield_sphere`."""
         dist, pos, n = _sphere_surface(h, s, subgrid_size)
-        mask = dist < jp.minimum(0, dist.min() + 1e-3)
-        if ncon == 4:
-            idx = collision_convex._manifold_points(pos, mask, jp.mean(n, axis=0))
-        else:
-            deepest = dist.argmin()
-            farthest = jp.where(mask, jp.sum((pos - pos[deepest]) ** 2, axis=1), -1.0).argmax()
-            idx = jp.array([deepest, farthest])
-        dist, pos, n = dist[idx], pos[idx], n[idx]
-        unique = jp.tril(idx == idx[:, None]).sum(axis=1) == 1
-        dist = jp.where(unique, dist, 1)
-        pos = jax.vmap(lambda p: h.mat @ p + h.pos)(pos)
-        n = jax.vmap(lambda n: h.mat @ n)(n)
-        return dist, pos, jax.vmap(math.make_frame)(n)
+        return _select_contacts(h, dist, pos, n, ncon)
 
     return hfield_sphere_surface
 
