@@ -72,24 +72,16 @@ def _sphere_prism(sphere, convex):
     return dist, convex.mat @ pos + convex.pos, convex.mat @ n
 
 
-def _make_hfield_sphere(ncon: int):
-    @collision_convex.collider(ncon=ncon)
-    def hfield_sphere(h, s, subgrid_size):
-        """MJX's ``hfield_sphere`` over :func:`_sphere_prism`. ``ncon`` 4: MJX's own manifold
-        of four points among the prism contacts within 1 mm of the deepest; 2: the deepest and,
-        of those within 1 mm of it, the one farthest from it (a foot in a groove or against a
-        step keeps both walls)."""
-        rbound = jp.max(s.size)
-        dist, pos, n = collision_convex._hfield_collision(_sphere_prism, h, s, rbound, subgrid_size)
-        return _select_contacts(h, dist, pos, n, ncon)
-
-    return hfield_sphere
+def _prism_candidates(h, s, subgrid_size):
+    """MJX's prism-by-prism candidates (``_hfield_collision``) over :func:`_sphere_prism`."""
+    return collision_convex._hfield_collision(_sphere_prism, h, s, jp.max(s.size), subgrid_size)
 
 
 def _select_contacts(h, dist, pos, n, ncon: int):
     """MJX's contact selection of ``hfield_sphere`` over candidate contacts in the height-field
     frame (4: its manifold of four points within 1 mm of the deepest; 2: the deepest and the
-    farthest from it within 1 mm), duplicates disabled, then back to the world frame."""
+    farthest from it within 1 mm, so a foot in a groove or against a step keeps both walls),
+    duplicates disabled, then back to the world frame."""
     mask = dist < jp.minimum(0, dist.min() + 1e-3)
     if ncon == 4:
         idx = collision_convex._manifold_points(pos, mask, jp.mean(n, axis=0))
@@ -103,12 +95,6 @@ def _select_contacts(h, dist, pos, n, ncon: int):
     pos = jax.vmap(lambda p: h.mat @ p + h.pos)(pos)
     n = jax.vmap(lambda n: h.mat @ n)(n)
     return dist, pos, jax.vmap(math.make_frame)(n)
-
-
-# Contacts per sphere-hfield pair -> collider. 4 is MJX's count; 2 halves the contact rows of the
-# constraint problem (docs/design/physics.md §6).
-COLLIDERS = {4: _make_hfield_sphere(4), 2: _make_hfield_sphere(2)}
-hfield_sphere = COLLIDERS[4]
 
 
 # --- a cheaper variant: the sphere against the top triangles only ------------------------------
@@ -191,18 +177,23 @@ def _sphere_surface(h, s, subgrid_size):
     return collide(tri)
 
 
-def _make_hfield_sphere_surface(ncon: int):
+def _make_collider(candidates, ncon: int):
+    """An MJX (HFIELD, SPHERE) collider: ``candidates`` (dist, pos, normal per prism or triangle,
+    height-field frame) reduced to ``ncon`` contacts by :func:`_select_contacts`."""
     @collision_convex.collider(ncon=ncon)
-    def hfield_sphere_surface(h, s, subgrid_size):
-        """:func:`_sphere_surface` with the same contact selection as :func:`hfield_sphere`."""
-        dist, pos, n = _sphere_surface(h, s, subgrid_size)
-        return _select_contacts(h, dist, pos, n, ncon)
+    def hfield_sphere(h, s, subgrid_size):
+        return _select_contacts(h, *candidates(h, s, subgrid_size), ncon)
 
-    return hfield_sphere_surface
+    return hfield_sphere
 
 
-SURFACE_COLLIDERS = {4: _make_hfield_sphere_surface(4), 2: _make_hfield_sphere_surface(2)}
-_TABLES = {"prisms": COLLIDERS, "surface": SURFACE_COLLIDERS}
+# collider name -> contacts per sphere-hfield pair -> collider. "prisms": MJX's test with the
+# inside fix; "surface": the top triangles only. 4 contacts is MJX's count; 2 halves the contact
+# rows of the constraint problem (docs/design/physics.md §6).
+_TABLES = {name: {ncon: _make_collider(candidates, ncon) for ncon in (4, 2)}
+           for name, candidates in (("prisms", _prism_candidates), ("surface", _sphere_surface))}
+COLLIDERS = _TABLES["prisms"]
+hfield_sphere = COLLIDERS[4]
 
 
 def install(contacts: int = 4, collider: str = "prisms") -> None:

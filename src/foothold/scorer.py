@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from foothold import runs
-from foothold.dataset import STATUS
 from foothold.basis import DecisionSurface, Genes, surface_values, within_bounds
+from foothold.dataset import STATUS
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
 LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)

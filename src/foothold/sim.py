@@ -41,8 +41,9 @@ MJCF_PATH = Path(__file__).resolve().parents[2] / "mjcf" / "ragno.xml"
 Z_MIN = -0.05  # m, lowest height any trial world may hold
 Z_ELEVATION = 0.10  # m, so world heights span [-0.05, 0.05]
 HFIELD_BASE = 0.02  # m, depth of the hfield box below Z_MIN
-MJX_CPU_CHUNK = 64  # XLA:CPU hangs on vmapped MJX batches of 128 or more
-MJX_CPU_CHUNK_SURFACE = 32  # ... and with the "surface" collider already at 64 (32 runs)
+# Worlds per MJX chunk on XLA:CPU, per collider: larger vmapped batches hang there (128 with the
+# prism collider, already 64 with the "surface" one)
+MJX_CPU_CHUNK = {"prisms": 64, "surface": 32}
 BACKENDS = ("auto", "c", "mjx", "warp")
 # What produced the contacts, per resolved backend. Recorded in sweep manifests; a sweep refuses
 # to resume across a change (MJX-JAX results changed with foothold.mjx_collision).
@@ -282,8 +283,7 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
 
     n_world, n_steps, _ = ctrl.shape
     on_cpu = jax.default_backend() == "cpu"
-    cpu_chunk = MJX_CPU_CHUNK_SURFACE if collider == "surface" else MJX_CPU_CHUNK
-    chunk = min(n_world, cpu_chunk) if on_cpu else n_world
+    chunk = min(n_world, MJX_CPU_CHUNK[collider]) if on_cpu else n_world
     runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider)
     parts = []
     for start in _chunks(n_world, chunk, "MJX rollout"):
