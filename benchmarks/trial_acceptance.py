@@ -7,20 +7,26 @@
 (c) --mjx: MJX vs MuJoCo C on the first --mjx-trials (64) trials: Spearman rho, median
     |difference|, MJX blow-ups (flagged fell), per primitive height.
 
-Usage: PYTHONPATH=src python benchmarks/trial_acceptance.py [--mjx] [--trials N] [--out FILE]
+Usage: PYTHONPATH=src python benchmarks/trial_acceptance.py [--mjx] [--trials N] [--seed S] [--set NAME=VALUE,...] [--out FILE]
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from foothold import robot, trials
-from foothold.runs import atomic_write_json
-from foothold.terrain import primitive_grid
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_trials import parse_overrides  # noqa: E402
+
+from foothold import robot, trials  # noqa: E402
+from foothold.runs import atomic_write_json  # noqa: E402
+from foothold.terrain import primitive_grid  # noqa: E402
 
 
 def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
@@ -68,6 +74,9 @@ def main(argv=None):
     parser.add_argument("--friction", type=float, default=None)
     parser.add_argument("--solref-time", type=float, default=None, help="contact time constant, s")
     parser.add_argument("--dt", type=float, default=None, help="time step, s")
+    parser.add_argument("--set", default="", metavar="NAME=VALUE,...",
+                        help="TrialConfig overrides for both engines, e.g. mjx_contacts=2 "
+                             "(mjx_* fields change only MJX)")
     parser.add_argument("--out", default="benchmarks/results/trial_acceptance.json")
     args = parser.parse_args(argv)
     config = trials.TrialConfig(backend="c")
@@ -77,6 +86,7 @@ def main(argv=None):
         config = dataclasses.replace(config, dt=args.dt)
     if args.solref_time is not None:
         config = dataclasses.replace(config, solref=(args.solref_time, 1.0))
+    config = dataclasses.replace(config, **parse_overrides(args.set))
     variants, batch = sweep_sample(args.trials, seed=args.seed)
     t0 = time.perf_counter()
     moving = trials.run_trials(batch, config)
