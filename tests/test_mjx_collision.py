@@ -141,3 +141,60 @@ def test_closest_point_on_triangle_against_dense_sampling():
     assert np.all(found <= brute + 1e-5)
     assert np.all(found >= brute - edge / 200 - 1e-5)
     assert inside.any() and (~inside).any()
+
+
+def _surface_signed_distance(heights, size, centre, samples=61):
+    """Brute force: signed distance from ``centre`` to a MuJoCo height field's triangulated
+    surface (vertex (r, c) at x = c dx - size[0], y = r dy - size[1]; each cell split along its
+    (c, r)-(c+1, r+1) diagonal, as MJX splits it), by dense sampling of every triangle; negative
+    where the centre lies under the surface. Returns (distance, nearest surface point, surface
+    height straight over or under the centre)."""
+    nrow, ncol = heights.shape
+    xs = np.linspace(-size[0], size[0], ncol)
+    ys = np.linspace(-size[1], size[1], nrow)
+    vert = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None], heights * size[2]), axis=-1)
+    p00, p10, p01, p11 = vert[:-1, :-1], vert[:-1, 1:], vert[1:, :-1], vert[1:, 1:]  # p<dc><dr>
+    tris = np.concatenate([np.stack([p00, p11, p01], -2), np.stack([p00, p10, p11], -2)]).reshape(-1, 3, 3)
+    u, v = np.meshgrid(np.linspace(0, 1, samples), np.linspace(0, 1, samples))
+    keep = u + v <= 1
+    pts = tris[:, None, 0] + u[keep][None, :, None] * (tris[:, None, 1] - tris[:, None, 0]) \
+        + v[keep][None, :, None] * (tris[:, None, 2] - tris[:, None, 0])
+    pts = pts.reshape(-1, 3)
+    near = np.linalg.norm(pts - centre, axis=1).argmin()
+    # under: below the surface straight over the centre (the nearest sample in x, y)
+    over = pts[np.linalg.norm(pts[:, :2] - centre[:2], axis=1).argmin()]
+    sign = -1.0 if centre[2] < over[2] else 1.0
+    return sign * np.linalg.norm(pts[near] - centre), pts[near], over[2]
+
+
+def test_surface_collider_depth_is_the_signed_distance_to_the_surface(monkeypatch):
+    """The triangle collider's deepest contact is radius minus the signed distance from the
+    sphere centre to the height-field surface, on rough random terrain (slopes up to 2) and with
+    centres above and under the surface; its normal points from the surface to the centre,
+    or from the centre out to the nearest surface point where the centre is under it. Two
+    contacts per foot, which always keep the deepest (MJX's four-point manifold can drop it for
+    points up to 1 mm shallower)."""
+    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, mjx_collision._TABLES["surface"][2])
+    rng = np.random.default_rng(7)
+    size = (0.05, 0.05, 0.01)
+    checked = under = 0
+    for _ in range(16):
+        heights = rng.uniform(0, 1, (21, 21)).astype(np.float32)
+        centre = np.array([*rng.uniform(-0.03, 0.03, 2), 0.0])
+        centre[2] = _surface_signed_distance(heights, size, centre)[2] + rng.uniform(-0.004, 0.006)
+        xml = f"""<mujoco><asset><hfield name="h" nrow="21" ncol="21" size="{size[0]} {size[1]} {size[2]} 0.01"/>
+        </asset><worldbody><geom type="hfield" hfield="h"/><body pos="{centre[0]} {centre[1]} {centre[2]}">
+        <freejoint/><geom type="sphere" size="{RADIUS}"/></body></worldbody></mujoco>"""
+        model = mujoco.MjModel.from_xml_string(xml)
+        model.hfield_data[:] = heights.ravel()
+        signed, nearest, _ = _surface_signed_distance(heights, size, centre)
+        m_dist, m_normal = _mjx_contacts(model)
+        if signed >= RADIUS:
+            assert len(m_dist) == 0
+            continue
+        assert abs(m_dist.min() - (signed - RADIUS)) < 3e-4  # to the sampling's resolution
+        outward = (centre - nearest) * np.sign(signed)
+        assert m_normal[m_dist.argmin()] @ (outward / np.linalg.norm(outward)) > 0.9
+        checked += 1
+        under += signed < 0
+    assert checked >= 12 and under >= 3

@@ -161,20 +161,40 @@ def _sphere_surface(h, s, subgrid_size):
     tri = cell(rs, cs).reshape(-1, 3, 3)
 
     @jax.vmap
-    def collide(t):
+    def closest(t):
         a, b, c = t
         n_tri = jp.cross(b - a, c - a)
         n_tri = n_tri * jp.sign(n_tri[2]) / jp.maximum(jp.linalg.norm(n_tri), 1e-12)  # upward
-        pt, inside = _closest_point_on_triangle(centre, a, b, c)
-        n, d = math.normalize_with_norm(centre - pt)
-        below = inside & (jp.dot(centre - a, n_tri) < 0)  # centre under the surface
-        n = jp.where(below | (d < 1e-6) | (n[2] < 1e-6), n_tri, n)
-        d = jp.where(below, -d, d)
-        dist = d - radius
-        pos = 0.5 * (pt + centre - n * radius)
-        return dist, pos, n
+        pt, _ = _closest_point_on_triangle(centre, a, b, c)
+        # the centre lies under the surface where it is below the triangle straight over or under it
+        u, v, w = _barycentric_xy(centre[:2], a[:2], b[:2], c[:2])
+        over = (u >= 0) & (v >= 0) & (w >= 0)
+        under = over & (centre[2] < u * a[2] + v * b[2] + w * c[2])
+        return pt, n_tri, under
 
-    return collide(tri)
+    pt, n_tri, under = closest(tri)
+    under = jp.any(under)  # the terrain is a height function: one test decides for every triangle
+    n, d = jax.vmap(math.normalize_with_norm)(centre - pt)
+    d_near = d.min()
+    # centre above the surface: each triangle's own gap and the direction from it to the centre
+    # (its normal where that direction is degenerate or points down). Under it: the way out is
+    # to the nearest surface point, depth d_near + radius; farther triangles rank as shallower.
+    n_above = jp.where(((d < 1e-6) | (n[:, 2] < 1e-6))[:, None], n_tri, n)
+    n_under = jp.where((d < 1e-6)[:, None], n_tri, -n)
+    n = jp.where(under, n_under, n_above)
+    dist = jp.where(under, d - 2.0 * d_near, d) - radius
+    pos = 0.5 * (pt + centre - n * radius)
+    return dist, pos, n
+
+
+def _barycentric_xy(p, a, b, c):
+    """Barycentric coordinates of the 2-D point ``p`` in triangle (a, b, c)."""
+    v0, v1, v2 = b - a, c - a, p - a
+    den = v0[0] * v1[1] - v1[0] * v0[1]
+    den = jp.where(jp.abs(den) > 1e-12, den, 1e-12)
+    v = (v2[0] * v1[1] - v1[0] * v2[1]) / den
+    w = (v0[0] * v2[1] - v2[0] * v0[1]) / den
+    return 1.0 - v - w, v, w
 
 
 def _make_collider(candidates, ncon: int):
