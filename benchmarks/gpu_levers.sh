@@ -1,19 +1,26 @@
 #!/usr/bin/env bash
-# MJX-JAX throughput levers on one GPU, in one device call (about 8 minutes on an H100):
-# batch 16,384, physics only: defaults; joint limits off, two contacts per foot and the triangle
-# ("surface") sphere-hfield collider together; the first two together, with and without a 1e-6
-# solver tolerance; then each of the three alone. Each lever is physics-checked
-# against MuJoCo C on the CPU (docs/design/physics.md §5-6). Results: OUT_DIR/levers_b16384_*.json.
-#   usage: [PYTHON=python] bash benchmarks/gpu_levers.sh OUT_DIR [BATCH]
+# MJX-JAX throughput levers on one GPU, in one device call. Each RUN is BATCH[:SETTINGS[:e2e]]:
+# a batch size, TrialConfig overrides (bench_trials.py --set syntax) and, with ':e2e', an
+# end-to-end run_trials pass as well (status counts: did any world fall?). Without RUNs: batch
+# 16,384, physics only, defaults, then joint limits off + two contacts per foot + the triangle
+# ("surface") collider, the first two alone together, and each of the three alone (about
+# 7 minutes on an H100). Each lever is physics-checked against MuJoCo C on the CPU
+# (docs/design/physics.md §6). Results: OUT_DIR/levers_b<BATCH>_<settings>.json.
+#   usage: [PYTHON=python] bash benchmarks/gpu_levers.sh OUT_DIR [RUN ...]
 set -uo pipefail
 out=${1:?output folder}
-batch=${2:-16384}
+shift
+runs=("$@")
+if [ ${#runs[@]} -eq 0 ]; then
+  runs=(16384 16384:joint_limits=0,mjx_contacts=2,mjx_collider=surface 16384:joint_limits=0,mjx_contacts=2
+        16384:joint_limits=0 16384:mjx_contacts=2 16384:mjx_collider=surface)
+fi
 cd "$(dirname "$0")/.."
 export PYTHONPATH="${PYTHONPATH:+$PYTHONPATH:}src" PYTHONUNBUFFERED=1
-for set in "" "joint_limits=0,mjx_contacts=2,mjx_collider=surface" "joint_limits=0,mjx_contacts=2" \
-           "joint_limits=0,mjx_contacts=2,tolerance=1e-6" "joint_limits=0" "mjx_contacts=2" \
-           "mjx_collider=surface"; do
+for run in "${runs[@]}"; do
+  IFS=: read -r batch set mode <<<"$run"
   tag=${set:-defaults}; tag=${tag//=/}; tag=${tag//,/_}; tag=${tag//-/m}
-  "${PYTHON:-python3}" benchmarks/bench_trials.py --backend mjx --batch "$batch" --physics-only \
-    ${set:+--set "$set"} --out-dir "$out" --name "levers_b${batch}_${tag}"
+  [ "$mode" = e2e ] && extra=() || extra=(--physics-only)
+  "${PYTHON:-python3}" benchmarks/bench_trials.py --backend mjx --batch "$batch" "${extra[@]}" \
+    ${set:+--set "$set"} --out-dir "$out" --name "levers_b${batch}_${tag}${mode:+_$mode}"
 done
