@@ -14,18 +14,24 @@ RADIUS = 0.008
 KEY = (GeomType.HFIELD, GeomType.SPHERE)
 
 
+def _hfield_scene(heights: np.ndarray, size, sphere_pos) -> mujoco.MjModel:
+    """A 21 x 21 hfield over +-size[0], +-size[1] (cells of size / 10), elevation size[2],
+    with ``heights`` (21, 21), rows along y, and a free sphere of RADIUS at ``sphere_pos``."""
+    xml = f"""<mujoco><asset><hfield name="h" nrow="21" ncol="21" size="{size[0]} {size[1]} {size[2]} 0.01"/>
+    </asset><worldbody><geom type="hfield" hfield="h"/>
+    <body pos="{sphere_pos[0]} {sphere_pos[1]} {sphere_pos[2]}"><freejoint/><geom type="sphere" size="{RADIUS}"/></body>
+    </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    model.hfield_data[:] = np.asarray(heights, np.float32).ravel()
+    return model
+
+
 def _scene(sphere_x: float, wall_side: int) -> mujoco.MjModel:
     """21 x 21 hfield over +-5 cm (5 mm cells), a 4 cm step rising between the vertices at
     |x| = 2.5 and 3.0 cm on one side of the hfield's centre, and a free sphere beside the wall."""
-    xml = f"""<mujoco><asset><hfield name="h" nrow="21" ncol="21" size="0.05 0.05 0.04 0.01"/></asset>
-    <worldbody><geom type="hfield" hfield="h"/>
-    <body pos="{sphere_x} 0.001 0.0095"><freejoint/><geom type="sphere" size="{RADIUS}"/></body>
-    </worldbody></mujoco>"""
-    model = mujoco.MjModel.from_xml_string(xml)
     x = np.linspace(-0.05, 0.05, 21)
     step = (x >= 0.0299) if wall_side > 0 else (x <= -0.0299)
-    model.hfield_data[:] = np.broadcast_to(step.astype(np.float32), (21, 21)).ravel()
-    return model
+    return _hfield_scene(np.broadcast_to(step, (21, 21)), (0.05, 0.05, 0.04), (sphere_x, 0.001, 0.0095))
 
 
 def _c_contacts(model):
@@ -182,11 +188,7 @@ def test_surface_collider_depth_is_the_signed_distance_to_the_surface(monkeypatc
         heights = rng.uniform(0, 1, (21, 21)).astype(np.float32)
         centre = np.array([*rng.uniform(-0.03, 0.03, 2), 0.0])
         centre[2] = _surface_signed_distance(heights, size, centre)[2] + rng.uniform(-0.004, 0.006)
-        xml = f"""<mujoco><asset><hfield name="h" nrow="21" ncol="21" size="{size[0]} {size[1]} {size[2]} 0.01"/>
-        </asset><worldbody><geom type="hfield" hfield="h"/><body pos="{centre[0]} {centre[1]} {centre[2]}">
-        <freejoint/><geom type="sphere" size="{RADIUS}"/></body></worldbody></mujoco>"""
-        model = mujoco.MjModel.from_xml_string(xml)
-        model.hfield_data[:] = heights.ravel()
+        model = _hfield_scene(heights, size, centre)
         signed, nearest, _ = _surface_signed_distance(heights, size, centre)
         m_dist, m_normal = _mjx_contacts(model)
         if signed >= RADIUS:
