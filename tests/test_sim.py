@@ -104,3 +104,7 @@ def test_sim_config_rejects_bad_physics():
         sim.SimConfig(solref=(0.001, 1.0))  # below 2 dt
     with pytest.raises(ValueError):
         sim.SimConfig(dt=0.0)
+    with pytest.raises(ValueError, match="mjx_contacts must be 2 or 4"):
+        sim.SimConfig(mjx_contacts=3)
+    with pytest.raises(ValueError, match="mjx_collider must be"):
+        sim.SimConfig(mjx_collider="mesh")
