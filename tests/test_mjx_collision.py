@@ -149,12 +149,10 @@ def test_closest_point_on_triangle_against_dense_sampling():
     assert inside.any() and (~inside).any()
 
 
-def _surface_signed_distance(heights, size, centre, samples=61):
-    """Brute force: signed distance from ``centre`` to a MuJoCo height field's triangulated
-    surface (vertex (r, c) at x = c dx - size[0], y = r dy - size[1]; each cell split along its
-    (c, r)-(c+1, r+1) diagonal, as MJX splits it), by dense sampling of every triangle; negative
-    where the centre lies under the surface. Returns (distance, nearest surface point, surface
-    height straight over or under the centre)."""
+def _surface_samples(heights, size, samples=61):
+    """Dense points on a MuJoCo height field's triangulated surface (vertex (r, c) at
+    x = c dx - size[0], y = r dy - size[1]; each cell split along its (c, r)-(c+1, r+1) diagonal,
+    as MJX splits it), (N, 3)."""
     nrow, ncol = heights.shape
     xs = np.linspace(-size[0], size[0], ncol)
     ys = np.linspace(-size[1], size[1], nrow)
@@ -165,12 +163,20 @@ def _surface_signed_distance(heights, size, centre, samples=61):
     keep = u + v <= 1
     pts = tris[:, None, 0] + u[keep][None, :, None] * (tris[:, None, 1] - tris[:, None, 0]) \
         + v[keep][None, :, None] * (tris[:, None, 2] - tris[:, None, 0])
-    pts = pts.reshape(-1, 3)
+    return pts.reshape(-1, 3)
+
+
+def _height_over(pts, xy):
+    """Surface height straight over or under ``xy`` (the nearest sample in x, y)."""
+    return pts[np.linalg.norm(pts[:, :2] - xy, axis=1).argmin(), 2]
+
+
+def _surface_signed_distance(pts, centre):
+    """Brute force: signed distance from ``centre`` to the sampled surface ``pts``, negative
+    where the centre lies under it. Returns (distance, nearest surface point)."""
     near = np.linalg.norm(pts - centre, axis=1).argmin()
-    # under: below the surface straight over the centre (the nearest sample in x, y)
-    over = pts[np.linalg.norm(pts[:, :2] - centre[:2], axis=1).argmin()]
-    sign = -1.0 if centre[2] < over[2] else 1.0
-    return sign * np.linalg.norm(pts[near] - centre), pts[near], over[2]
+    sign = -1.0 if centre[2] < _height_over(pts, centre[:2]) else 1.0
+    return sign * np.linalg.norm(pts[near] - centre), pts[near]
 
 
 def test_surface_collider_depth_is_the_signed_distance_to_the_surface(monkeypatch):
@@ -187,9 +193,10 @@ def test_surface_collider_depth_is_the_signed_distance_to_the_surface(monkeypatc
     for _ in range(16):
         heights = rng.uniform(0, 1, (21, 21)).astype(np.float32)
         centre = np.array([*rng.uniform(-0.03, 0.03, 2), 0.0])
-        centre[2] = _surface_signed_distance(heights, size, centre)[2] + rng.uniform(-0.004, 0.006)
+        pts = _surface_samples(heights, size)
+        centre[2] = _height_over(pts, centre[:2]) + rng.uniform(-0.004, 0.006)
         model = _hfield_scene(heights, size, centre)
-        signed, nearest, _ = _surface_signed_distance(heights, size, centre)
+        signed, nearest = _surface_signed_distance(pts, centre)
         m_dist, m_normal = _mjx_contacts(model)
         if signed >= RADIUS:
             assert len(m_dist) == 0
