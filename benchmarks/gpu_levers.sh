@@ -3,9 +3,11 @@
 # a batch size, TrialConfig overrides (bench_trials.py --set syntax) and, with ':e2e', an
 # end-to-end run_trials pass as well (status counts: did any world fall?). Without RUNs: batch
 # 16,384, physics only, defaults, then joint limits off + two contacts per foot + the triangle
-# ("surface") collider, the first two alone together, and each of the three alone (about
-# 7 minutes on an H100). Each lever is physics-checked against MuJoCo C on the CPU
-# (docs/design/physics.md §6). Results: OUT_DIR/levers_b<BATCH>_<settings>.json.
+# ("surface") collider, the first two alone together, and each of the three alone. A physics-only
+# run at 16,384 took about a minute on an H100 (compile 13 s, then two passes of 22 s:
+# results/trials_mjx_gpu-NVIDIA-H100-80GB-HBM3_b16384.json); ':e2e' adds a third pass. Each
+# lever is physics-checked against MuJoCo C on the CPU (docs/design/physics.md §6).
+# Results: OUT_DIR/levers_b<BATCH>_<settings>[_e2e].json.
 #   usage: [PYTHON=python] bash benchmarks/gpu_levers.sh OUT_DIR [RUN ...]
 set -uo pipefail
 out=${1:?output folder}
