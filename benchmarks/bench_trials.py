@@ -53,15 +53,33 @@ def device_name(backend: str) -> str:
 
 
 def parse_overrides(text: str) -> dict:
-    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float)."""
+    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float).
+
+    Raises argparse.ArgumentTypeError, naming the item, for an item that is not NAME=VALUE, a
+    name TrialConfig does not have, or a value it rejects, so a script fails before any work."""
     out = {}
     for item in filter(None, text.split(",")):
-        name, value = item.split("=")
+        name, eq, value = item.partition("=")
+        if not (name and eq and value):
+            raise argparse.ArgumentTypeError(f"override {item!r} is not NAME=VALUE")
         try:
             out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
         except ValueError:
             out[name] = value  # a word, e.g. mjx_collider=surface
+    known = {f.name for f in dataclasses.fields(trials.TrialConfig)}
+    if unknown := sorted(set(out) - known):
+        raise argparse.ArgumentTypeError(f"TrialConfig has no field {unknown}; fields: {sorted(known)}")
+    try:
+        dataclasses.replace(trials.TrialConfig(), **out)
+    except ValueError as err:  # TrialError and SimConfig's checks
+        raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
     return out
+
+
+def override_text(text: str) -> str:
+    """argparse type of a --set/--variant string: checked by parse_overrides, kept as text."""
+    parse_overrides(text)
+    return text
 
 
 def bench(backend: str, n_trials: int, overrides: dict | None = None, end_to_end: bool = True) -> dict:
@@ -108,7 +126,7 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=None,
                         help="worlds per call (default: 256 for c, 64 for mjx)")
     parser.add_argument("--trials", type=int, default=None, help="alias of --batch")
-    parser.add_argument("--set", default="", metavar="NAME=VALUE,...",
+    parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=override_text,
                         help="TrialConfig overrides, e.g. iterations=5 (named in the result file)")
     parser.add_argument("--physics-only", action="store_true",
                         help="skip the end-to-end run_trials pass (saves a third of the time)")

@@ -23,7 +23,7 @@ from scipy.stats import spearmanr
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_trials import parse_overrides  # noqa: E402
+from bench_trials import override_text, parse_overrides  # noqa: E402
 
 from foothold import trials  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
@@ -60,7 +60,7 @@ def compare(batch: trials.TrialBatch, overrides: dict) -> dict:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--variant", action="append", default=[],
+    parser.add_argument("--variant", action="append", default=[], type=override_text,
                         help="TrialConfig overrides, e.g. lower_s=0.25 (repeatable; the defaults always run)")
     parser.add_argument("--out", default="benchmarks/results/mjx_parity_steep.json")
     args = parser.parse_args(argv)

@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_trials import parse_overrides  # noqa: E402
+from bench_trials import override_text, parse_overrides  # noqa: E402
 
 from foothold import robot, trials  # noqa: E402
 from foothold.runs import atomic_write_json  # noqa: E402
@@ -74,7 +74,7 @@ def main(argv=None):
     parser.add_argument("--friction", type=float, default=None)
     parser.add_argument("--solref-time", type=float, default=None, help="contact time constant, s")
     parser.add_argument("--dt", type=float, default=None, help="time step, s")
-    parser.add_argument("--set", default="", metavar="NAME=VALUE,...",
+    parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=override_text,
                         help="TrialConfig overrides for both engines, e.g. mjx_contacts=2 "
                              "(mjx_* fields change only MJX)")
     parser.add_argument("--out", default="benchmarks/results/trial_acceptance.json")

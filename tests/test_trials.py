@@ -177,14 +177,38 @@ def test_mjx_agrees_with_mujoco_c():
     assert np.median(np.abs(a - b)) <= PARITY_MEDIAN_DIFF_MAX * np.median(a)
 
 
-def _acceptance_helpers():
+def _benchmarks_on_path():
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+
+def _acceptance_helpers():
+    _benchmarks_on_path()
     from trial_acceptance import classify, sweep_sample
 
     return classify, sweep_sample
+
+
+def test_benchmark_overrides_are_checked_before_any_work():
+    """--set / --variant of the trial benchmarks: TrialConfig fields as numbers or words; a
+    malformed item, an unknown field or a value TrialConfig rejects stops argument parsing."""
+    import argparse
+
+    _benchmarks_on_path()
+    from bench_trials import main, parse_overrides
+
+    assert parse_overrides("joint_limits=0,tolerance=1e-6,mjx_collider=surface,") == dict(
+        joint_limits=0, tolerance=1e-6, mjx_collider="surface")
+    assert parse_overrides("") == {}
+    for text, message in [("joint_limits", "not NAME=VALUE"), ("iterations=", "not NAME=VALUE"),
+                          ("foo=1", "no field"), ("mjx_contacts=3", "must be 2 or 4"),
+                          ("step_length=0.5", "step_length must be in")]:
+        with pytest.raises(argparse.ArgumentTypeError, match=message):
+            parse_overrides(text)
+    with pytest.raises(SystemExit):  # argparse's usage error, before any model is built
+        main(["--backend", "c", "--set", "foo=1"])
 
 
 def test_contact_height_of_a_sphere_on_a_plane():
