@@ -48,8 +48,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--contacts", type=int, default=4, help="contacts per foot (4 or 2)")
-    parser.add_argument("--collider", default="prisms", help="prisms (MJX's, fixed) or surface")
+    parser.add_argument("--contacts", type=int, choices=(2, 4),
+                        help="contacts per foot (default: TrialConfig's mjx_contacts)")
+    parser.add_argument("--collider", choices=("prisms", "surface"),
+                        help="prisms (MJX's, fixed) or surface (default: TrialConfig's mjx_collider)")
     parser.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
 
@@ -58,8 +60,10 @@ def main(argv=None) -> int:
     from mujoco import mjx
     from mujoco.mjx._src import collision_driver, smooth
 
-    mjx_collision.install(args.contacts, args.collider)
     config = trials.TrialConfig(backend="mjx")
+    args.contacts = args.contacts or config.mjx_contacts
+    args.collider = args.collider or config.mjx_collider
+    mjx_collision.install(args.contacts, args.collider)
     batch = trials.validate_batch(make_batch(args.batch))
     model = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim_config())
     plan = trials.plan_trials(batch, config)
@@ -98,6 +102,7 @@ def main(argv=None) -> int:
     # one step from a fresh Data (no warm start), the collision share is its fraction
     report = {"benchmark": "step_parts", "device": device_name("mjx"), "batch": args.batch,
               "contacts": args.contacts, "collider": args.collider,
+              "joint_limits": config.joint_limits,
               "repeats": args.repeats, "parts": parts,
               "collision_share_of_step": (parts["kinematics_collision"]["per_call_s"]
                                           - parts["kinematics"]["per_call_s"]) / parts["step"]["per_call_s"],

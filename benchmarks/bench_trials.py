@@ -97,7 +97,7 @@ def bench(backend: str, n_trials: int, overrides: dict | None = None, end_to_end
     timings = []
     for _ in range(2):
         t0 = time.perf_counter()
-        sim.simulate(model, hfield, plan.qpos0, qvel0, plan.ctrl, plan.marks, backend=backend)
+        trials.rollout(model, hfield, plan, config, qvel0)
         timings.append(time.perf_counter() - t0)
     first_s, run_s = timings
     trial_s, result = None, None

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from foothold import robot, trials
+from foothold import robot, sim, trials
 from foothold.terrain import TerrainError
 
 FLAT_SLIPPAGE_MAX = 0.2  # slippage / |f| of feet on flat ground (prototype median 0.06)
@@ -209,6 +209,26 @@ def test_benchmark_overrides_are_checked_before_any_work():
             parse_overrides(text)
     with pytest.raises(SystemExit):  # argparse's usage error, before any model is built
         main(["--backend", "c", "--set", "foo=1"])
+
+
+@pytest.mark.parametrize("overrides", [{}, dict(mjx_contacts=4, mjx_collider="prisms")])
+def test_benchmark_physics_pass_uses_the_config_contact_settings(monkeypatch, overrides):
+    """bench_trials' timed physics pass rolls out with the same MJX contact settings as
+    run_trials (the TrialConfig defaults, or the --set overrides), not sim's generic ones."""
+    _benchmarks_on_path()
+    import bench_trials
+
+    seen = []
+    real = sim.simulate
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs["mjx_contacts"], kwargs["mjx_collider"]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sim, "simulate", spy)
+    bench_trials.bench("c", 2, overrides, end_to_end=False)
+    config = dataclasses.replace(trials.TrialConfig(), **overrides)
+    assert seen and set(seen) == {(config.mjx_contacts, config.mjx_collider)}
 
 
 def test_contact_height_of_a_sphere_on_a_plane():

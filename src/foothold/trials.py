@@ -83,9 +83,13 @@ class TrialConfig:
     iterations: int = sim.SimConfig.iterations
     ls_iterations: int = sim.SimConfig.ls_iterations
     tolerance: float = sim.SimConfig.tolerance
-    joint_limits: bool = sim.SimConfig.joint_limits
-    mjx_contacts: int = sim.SimConfig.mjx_contacts
-    mjx_collider: str = sim.SimConfig.mjx_collider
+    # The three MJX-JAX throughput settings (docs/design/physics.md §6): the 18 joint-limit rows are
+    # never active in a stance trial (C: same statuses, slippage within 1e-6), two contacts per
+    # foot and the triangle collider keep MJX-vs-C rho 0.992 over the 280-trial sample; together
+    # +15 % env-steps/s on one GPU (H200, batch 16,384: 914,000 against 797,000).
+    joint_limits: bool = False
+    mjx_contacts: int = 2
+    mjx_collider: str = "surface"
     backend: str = "auto"
 
     def __post_init__(self):
@@ -290,6 +294,16 @@ def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndar
     return np.concatenate([k123, k4[..., None]], axis=-1).astype(np.float32)
 
 
+def rollout(model, hfield: np.ndarray, plan: TrialPlan, config: TrialConfig,
+            qvel0: np.ndarray) -> sim.Recording:
+    """The physics of ``run_trials``: the planned servo targets rolled out over the worlds'
+    ``sim.hfield_batch`` data on ``config.backend`` with the config's MJX contact settings
+    (benchmarks time this call)."""
+    return sim.simulate(model, hfield, plan.qpos0, qvel0, plan.ctrl,
+                        plan.marks, backend=sim.resolve_backend(config.backend),
+                        mjx_contacts=config.mjx_contacts, mjx_collider=config.mjx_collider)
+
+
 def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
                initial_qvel: np.ndarray | None = None) -> TrialResult:
     """Runs one stance trial per world of ``batch`` on ``config.backend``."""
@@ -299,11 +313,8 @@ def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
     qvel0 = np.zeros((n, model.nv)) if initial_qvel is None else np.asarray(initial_qvel, np.float64)
     if qvel0.shape != (n, model.nv):
         raise TrialError(f"initial_qvel must be ({n}, {model.nv}), got {qvel0.shape}")
-    backend = sim.resolve_backend(config.backend)
     plan = plan_trials(batch, config)
-    rec = sim.simulate(model, sim.hfield_batch(batch.heights), plan.qpos0, qvel0, plan.ctrl,
-                       plan.marks, backend=backend, mjx_contacts=config.mjx_contacts,
-                       mjx_collider=config.mjx_collider)
+    rec = rollout(model, sim.hfield_batch(batch.heights), plan, config, qvel0)
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])[None, :, None]
     p_start = np.where(in_a, rec.feet[:, 2], rec.feet[:, 0]).astype(np.float64)
     p_end = np.where(in_a, rec.feet[:, 3], rec.feet[:, 1]).astype(np.float64)
