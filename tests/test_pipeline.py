@@ -40,3 +40,18 @@ def test_pipeline_rejects_bad_input_before_work(tmp_path):
     # a bad feature list is refused before the sweep runs, not after it
     assert cli.main(["run", "--out", str(tmp_path / "o3"), "--features", "k1,k4"]) == 2
     assert not (tmp_path / "o3").exists()
+
+
+def test_python_dash_m_runs_the_same_command_line(tmp_path):
+    """``python -m foothold`` is the ``foothold`` script: same parser, same named-error exit."""
+    import subprocess
+    import sys
+
+    run = [sys.executable, "-m", "foothold"]
+    out = subprocess.run(run + ["--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "collect" in out.stdout
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.full((4, 4), np.nan, np.float32))
+    out = subprocess.run(run + ["terrain", "show", "--terrain", str(bad), "--out", str(tmp_path / "f")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "foothold: error: TerrainError" in out.stderr

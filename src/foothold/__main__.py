@@ -1,0 +1,7 @@
+"""``python -m foothold ...``: the same command line as the ``foothold`` script."""
+
+import sys
+
+from foothold.cli import main
+
+sys.exit(main())
