@@ -86,7 +86,8 @@ class TrialConfig:
     # The three MJX-JAX throughput settings (docs/design/physics.md §6): the 18 joint-limit rows are
     # never active in a stance trial (C: same statuses, slippage within 1e-6), two contacts per
     # foot and the triangle collider keep MJX-vs-C rho 0.992 over the 280-trial sample; together
-    # +15 % env-steps/s on one GPU (H200, batch 16,384: 914,000 against 797,000).
+    # 1.7x the MJX env-steps/s on one H200 at batch 16,384 (1,384,000 against 797,000) and 2.0x
+    # on a 2-core CPU at batch 64 (7,051 against 3,457).
     joint_limits: bool = False
     mjx_contacts: int = 2
     mjx_collider: str = "surface"
