@@ -6,6 +6,7 @@ sphere-hfield pairs of the six feet, foothold.mjx_collision), each after a warm-
 --repeats calls. compile_s apart. The gap between the two is dynamics + constraint solver.
 
     PYTHONPATH=src python benchmarks/bench_step_parts.py --batch 8192        # on a GPU
+    ... --set joint_limits=1 --contacts 4 --collider prisms                  # the settings before 6f2227d
 
 Writes benchmarks/results/step_parts_<device>_b<batch>.json.
 """
@@ -13,6 +14,7 @@ Writes benchmarks/results/step_parts_<device>_b<batch>.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -24,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_trials import device_name, make_batch  # noqa: E402
+from bench_trials import device_name, make_batch, override_text, parse_overrides  # noqa: E402
 
 from foothold import mjx_collision, sim, trials  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
@@ -52,6 +54,8 @@ def main(argv=None) -> int:
                         help="contacts per foot (default: TrialConfig's mjx_contacts)")
     parser.add_argument("--collider", choices=("prisms", "surface"),
                         help="prisms (MJX's, fixed) or surface (default: TrialConfig's mjx_collider)")
+    parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=override_text,
+                        help="other TrialConfig overrides, e.g. joint_limits=1 (as bench_trials.py)")
     parser.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args(argv)
 
@@ -60,10 +64,13 @@ def main(argv=None) -> int:
     from mujoco import mjx
     from mujoco.mjx._src import collision_driver, smooth
 
-    config = trials.TrialConfig(backend="mjx")
-    args.contacts = args.contacts or config.mjx_contacts
-    args.collider = args.collider or config.mjx_collider
-    mjx_collision.install(args.contacts, args.collider)
+    overrides = parse_overrides(args.set)
+    if args.contacts:
+        overrides["mjx_contacts"] = args.contacts
+    if args.collider:
+        overrides["mjx_collider"] = args.collider
+    config = dataclasses.replace(trials.TrialConfig(backend="mjx"), **overrides)
+    mjx_collision.install(config.mjx_contacts, config.mjx_collider)
     batch = trials.validate_batch(make_batch(args.batch))
     model = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim_config())
     plan = trials.plan_trials(batch, config)
@@ -101,14 +108,15 @@ def main(argv=None) -> int:
     # make_data inside each call is part of every row; the step row is the throughput ceiling of
     # one step from a fresh Data (no warm start), the collision share is its fraction
     report = {"benchmark": "step_parts", "device": device_name("mjx"), "batch": args.batch,
-              "contacts": args.contacts, "collider": args.collider,
-              "joint_limits": config.joint_limits,
+              "contacts": config.mjx_contacts, "collider": config.mjx_collider,
+              "joint_limits": config.joint_limits, "overrides": overrides,
               "repeats": args.repeats, "parts": parts,
               "collision_share_of_step": (parts["kinematics_collision"]["per_call_s"]
                                           - parts["kinematics"]["per_call_s"]) / parts["step"]["per_call_s"],
               "metadata": run_metadata()}
     name = re.sub(r"[^A-Za-z0-9_.-]+", "-", f"step_parts_{report['device']}_b{args.batch}"
-                  + ("" if (args.contacts, args.collider) == (4, "prisms") else f"_{args.collider}{args.contacts}"))
+                  + ("" if (config.mjx_contacts, config.mjx_collider) == (4, "prisms")
+                     else f"_{config.mjx_collider}{config.mjx_contacts}"))
     path = Path(args.out_dir) / f"{name}.json"
     atomic_write_json(path, report)
     print(json.dumps({k: v for k, v in report.items() if k != "metadata"}))

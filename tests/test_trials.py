@@ -209,6 +209,10 @@ def test_benchmark_overrides_are_checked_before_any_work():
             parse_overrides(text)
     with pytest.raises(SystemExit):  # argparse's usage error, before any model is built
         main(["--backend", "c", "--set", "foo=1"])
+    import bench_step_parts
+
+    with pytest.raises(SystemExit):
+        bench_step_parts.main(["--set", "foo=1"])
 
 
 @pytest.mark.parametrize("overrides", [{}, dict(mjx_contacts=4, mjx_collider="prisms")])
