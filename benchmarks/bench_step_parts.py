@@ -8,7 +8,7 @@ sphere-hfield pairs of the six feet, foothold.mjx_collision), each after a warm-
     PYTHONPATH=src python benchmarks/bench_step_parts.py --batch 8192        # on a GPU
     ... --set joint_limits=1 --contacts 4 --collider prisms                  # the settings before 6f2227d
 
-Writes benchmarks/results/step_parts_<device>_b<batch>.json.
+Writes benchmarks/results/step_parts_<device>_b<batch>[_<collider><contacts>][_<--set items>].json.
 """
 
 from __future__ import annotations
@@ -64,7 +64,8 @@ def main(argv=None) -> int:
     from mujoco import mjx
     from mujoco.mjx._src import collision_driver, smooth
 
-    overrides = parse_overrides(args.set)
+    extra = parse_overrides(args.set)  # named in the file name; --contacts/--collider have their tag
+    overrides = dict(extra)
     if args.contacts:
         overrides["mjx_contacts"] = args.contacts
     if args.collider:
@@ -116,7 +117,8 @@ def main(argv=None) -> int:
               "metadata": run_metadata()}
     name = re.sub(r"[^A-Za-z0-9_.-]+", "-", f"step_parts_{report['device']}_b{args.batch}"
                   + ("" if (config.mjx_contacts, config.mjx_collider) == (4, "prisms")
-                     else f"_{config.mjx_collider}{config.mjx_contacts}"))
+                     else f"_{config.mjx_collider}{config.mjx_contacts}")
+                  + "".join(f"_{k}{v}" for k, v in sorted(extra.items())))
     path = Path(args.out_dir) / f"{name}.json"
     atomic_write_json(path, report)
     print(json.dumps({k: v for k, v in report.items() if k != "metadata"}))
