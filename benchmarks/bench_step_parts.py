@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     config = dataclasses.replace(trials.TrialConfig(backend="mjx"), **overrides)
     mjx_collision.install(config.mjx_contacts, config.mjx_collider)
     batch = trials.validate_batch(make_batch(args.batch))
-    model = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim_config())
+    model = trials.world_model(config)
     plan = trials.plan_trials(batch, config)
     mx = mjx.put_model(model)
     in_axes = jax.tree_util.tree_map(lambda _: None, mx).replace(hfield_data=0)

@@ -86,7 +86,7 @@ def bench(backend: str, n_trials: int, overrides: dict | None = None, end_to_end
     config = dataclasses.replace(trials.TrialConfig(backend=backend), **(overrides or {}))
     batch = trials.validate_batch(make_batch(n_trials))
     t0 = time.perf_counter()
-    model = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim_config())
+    model = trials.world_model(config)
     build_s = time.perf_counter() - t0
     plan = trials.plan_trials(batch, config)  # warm the IK/rate-limit jit
     t0 = time.perf_counter()

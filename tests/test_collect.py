@@ -199,8 +199,7 @@ def test_injected_nan_is_flagged_counted_and_isolated(clean_tiny, tmp_path):
     bad_world = 2
 
     def nan_in_one_world(batch, config):
-        nv = sim.build_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN,
-                             config.sim_config()).nv
+        nv = trials.world_model(config).nv
         qvel = np.zeros((batch.heights.shape[0], nv))
         if int(batch_marker[0]) == 0:
             qvel[bad_world, :] = np.nan

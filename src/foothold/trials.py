@@ -295,6 +295,12 @@ def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndar
     return np.concatenate([k123, k4[..., None]], axis=-1).astype(np.float32)
 
 
+def world_model(config: TrialConfig):
+    """The MuJoCo model of one trial world (WORLD_SHAPE cells of WORLD_CELL from WORLD_ORIGIN)
+    with ``config``'s physics; cached by ``sim.build_model``, treat as read-only."""
+    return sim.build_model(WORLD_SHAPE, WORLD_CELL, WORLD_ORIGIN, config.sim_config())
+
+
 def rollout(model, hfield: np.ndarray, plan: TrialPlan, config: TrialConfig,
             qvel0: np.ndarray) -> sim.Recording:
     """The physics of ``run_trials``: the planned servo targets rolled out over the worlds'
@@ -310,7 +316,7 @@ def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
     """Runs one stance trial per world of ``batch`` on ``config.backend``."""
     batch = validate_batch(batch)
     n = batch.heights.shape[0]
-    model = sim.build_model(WORLD_SHAPE, WORLD_CELL, WORLD_ORIGIN, config.sim_config())
+    model = world_model(config)
     qvel0 = np.zeros((n, model.nv)) if initial_qvel is None else np.asarray(initial_qvel, np.float64)
     if qvel0.shape != (n, model.nv):
         raise TrialError(f"initial_qvel must be ({n}, {model.nv}), got {qvel0.shape}")
