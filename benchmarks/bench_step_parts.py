@@ -14,7 +14,6 @@ Writes benchmarks/results/step_parts_<device>_b<batch>[_<collider><contacts>][_<
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import re
 import sys
@@ -51,9 +50,9 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--contacts", type=int, choices=(2, 4),
-                        help="contacts per foot (default: TrialConfig's mjx_contacts)")
+                        help="contacts per foot (default: TrialConfig().sim.mjx_contacts)")
     parser.add_argument("--collider", choices=("prisms", "surface"),
-                        help="prisms (MJX's, fixed) or surface (default: TrialConfig's mjx_collider)")
+                        help="prisms (MJX's, fixed) or surface (default: TrialConfig().sim.mjx_collider)")
     parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=override_text,
                         help="other TrialConfig overrides, e.g. joint_limits=1 (as bench_trials.py)")
     parser.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
@@ -70,8 +69,9 @@ def main(argv=None) -> int:
         overrides["mjx_contacts"] = args.contacts
     if args.collider:
         overrides["mjx_collider"] = args.collider
-    config = dataclasses.replace(trials.TrialConfig(backend="mjx"), **overrides)
-    mjx_collision.install(config.mjx_contacts, config.mjx_collider)
+    config = trials.TrialConfig(backend="mjx").with_overrides(**overrides)
+    physics = config.sim
+    mjx_collision.install(physics.mjx_contacts, physics.mjx_collider)
     batch = trials.validate_batch(make_batch(args.batch))
     model = trials.world_model(config)
     plan = trials.plan_trials(batch, config)
@@ -109,15 +109,15 @@ def main(argv=None) -> int:
     # make_data inside each call is part of every row; the step row is the throughput ceiling of
     # one step from a fresh Data (no warm start), the collision share is its fraction
     report = {"benchmark": "step_parts", "device": device_name("mjx"), "batch": args.batch,
-              "contacts": config.mjx_contacts, "collider": config.mjx_collider,
-              "joint_limits": config.joint_limits, "overrides": overrides,
+              "contacts": physics.mjx_contacts, "collider": physics.mjx_collider,
+              "joint_limits": physics.joint_limits, "overrides": overrides,
               "repeats": args.repeats, "parts": parts,
               "collision_share_of_step": (parts["kinematics_collision"]["per_call_s"]
                                           - parts["kinematics"]["per_call_s"]) / parts["step"]["per_call_s"],
               "metadata": run_metadata()}
     name = re.sub(r"[^A-Za-z0-9_.-]+", "-", f"step_parts_{report['device']}_b{args.batch}"
-                  + ("" if (config.mjx_contacts, config.mjx_collider) == (4, "prisms")
-                     else f"_{config.mjx_collider}{config.mjx_contacts}")
+                  + ("" if (physics.mjx_contacts, physics.mjx_collider) == (4, "prisms")
+                     else f"_{physics.mjx_collider}{physics.mjx_contacts}")
                   + "".join(f"_{k}{v}" for k, v in sorted(extra.items())))
     path = Path(args.out_dir) / f"{name}.json"
     atomic_write_json(path, report)

@@ -53,7 +53,8 @@ def device_name(backend: str) -> str:
 
 
 def parse_overrides(text: str) -> dict:
-    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float).
+    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float), named by the
+    fields of TrialConfig or of its physics SimConfig (``TrialConfig.with_overrides``).
 
     Raises argparse.ArgumentTypeError, naming the item, for an item that is not NAME=VALUE, a
     name TrialConfig does not have, or a value it rejects, so a script fails before any work."""
@@ -66,12 +67,9 @@ def parse_overrides(text: str) -> dict:
             out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
         except ValueError:
             out[name] = value  # a word, e.g. mjx_collider=surface
-    known = {f.name for f in dataclasses.fields(trials.TrialConfig)}
-    if unknown := sorted(set(out) - known):
-        raise argparse.ArgumentTypeError(f"TrialConfig has no field {unknown}; fields: {sorted(known)}")
     try:
-        dataclasses.replace(trials.TrialConfig(), **out)
-    except ValueError as err:  # TrialError and SimConfig's checks
+        trials.TrialConfig().with_overrides(**out)
+    except ValueError as err:  # unknown names (TrialError), TrialConfig's and SimConfig's checks
         raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
     return out
 
@@ -83,7 +81,7 @@ def override_text(text: str) -> str:
 
 
 def bench(backend: str, n_trials: int, overrides: dict | None = None, end_to_end: bool = True) -> dict:
-    config = dataclasses.replace(trials.TrialConfig(backend=backend), **(overrides or {}))
+    config = trials.TrialConfig(backend=backend).with_overrides(**(overrides or {}))
     batch = trials.validate_batch(make_batch(n_trials))
     t0 = time.perf_counter()
     model = trials.world_model(config)

@@ -40,7 +40,7 @@ def hard_sample(n_trials: int = 64, seed: int = 7) -> trials.TrialBatch:
 
 
 def compare(batch: trials.TrialBatch, overrides: dict) -> dict:
-    config = dataclasses.replace(trials.TrialConfig(), **overrides)
+    config = trials.TrialConfig().with_overrides(**overrides)
     tic = time.perf_counter()
     c = trials.run_trials(batch, dataclasses.replace(config, backend="c"))
     m = trials.run_trials(batch, dataclasses.replace(config, backend="mjx"))

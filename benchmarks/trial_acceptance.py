@@ -81,12 +81,12 @@ def main(argv=None):
     args = parser.parse_args(argv)
     config = trials.TrialConfig(backend="c")
     if args.friction is not None:
-        config = dataclasses.replace(config, friction=args.friction)
+        config = config.with_overrides(friction=args.friction)
     if args.dt is not None:
-        config = dataclasses.replace(config, dt=args.dt)
+        config = config.with_overrides(dt=args.dt)
     if args.solref_time is not None:
-        config = dataclasses.replace(config, solref=(args.solref_time, 1.0))
-    config = dataclasses.replace(config, **parse_overrides(args.set))
+        config = config.with_overrides(solref=(args.solref_time, 1.0))
+    config = config.with_overrides(**parse_overrides(args.set))
     variants, batch = sweep_sample(args.trials, seed=args.seed)
     t0 = time.perf_counter()
     moving = trials.run_trials(batch, config)

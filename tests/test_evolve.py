@@ -179,7 +179,7 @@ def test_aic_selection_picks_the_lowest_aic(small_problem):
 )
 def test_bad_config_raises_before_compiling(change):
     with pytest.raises(EvolveError):
-        EvolveConfig(**{**SMALL.__dict__, **change}).validate()
+        EvolveConfig(**{**SMALL.__dict__, **change})
 
 
 def test_bad_samples_raise():

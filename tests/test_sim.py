@@ -14,10 +14,13 @@ DRIFT_TOL = 1e-3  # m
 MJX_C_TOL = 1e-3  # m: MJX (4 contacts per foot on an hfield) creeps up to ~0.5 mm in 4.5 s
 
 
+PHYSICS = sim.SimConfig()  # MuJoCo's solver defaults, MJX's four contacts per foot
+
+
 @pytest.fixture(scope="module")
 def model():
     # a world that covers the feet: 0.36 x 0.36 m
-    return sim.build_model((73, 73), 0.005, (-0.18, -0.18))
+    return sim.build_model((73, 73), 0.005, (-0.18, -0.18), PHYSICS)
 
 
 def _standing(model, backend):
@@ -26,7 +29,7 @@ def _standing(model, backend):
     ctrl = np.tile(q, (1, STAND_STEPS, 1))
     hfield = sim.hfield_batch(np.zeros((1, 73, 73)))
     return sim.simulate(model, hfield, qpos0, np.zeros((1, model.nv)), ctrl,
-                        (SETTLED_STEP, STAND_STEPS - 1), backend=backend)
+                        (SETTLED_STEP, STAND_STEPS - 1), PHYSICS, backend=backend)
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +71,7 @@ def test_each_world_has_its_own_terrain(model):
     qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT, 1, 0, 0, 0, q], (2, 1))
     qpos0[1, 2] += 0.02
     rec = sim.simulate(model, sim.hfield_batch(heights), qpos0, np.zeros((2, model.nv)),
-                       np.tile(q, (2, 300, 1)), (299,), backend="c")
+                       np.tile(q, (2, 300, 1)), (299,), PHYSICS, backend="c")
     np.testing.assert_allclose(rec.feet[1, 0, :, 2] - rec.feet[0, 0, :, 2], 0.02, atol=2e-4)
 
 
@@ -108,3 +111,22 @@ def test_sim_config_rejects_bad_physics():
         sim.SimConfig(mjx_contacts=3)
     with pytest.raises(ValueError, match="mjx_collider must be"):
         sim.SimConfig(mjx_collider="mesh")
+
+
+def test_simulate_refuses_a_config_the_model_was_not_built_with(model):
+    """simulate's physics config is the one its model came from: a model and a config that
+    disagree (say, another time step or joint limits) stop before any rollout."""
+    q = robot.stand_pose()
+    args = (model, sim.hfield_batch(np.zeros((1, 73, 73))),
+            np.r_[0.0, 0.0, robot.STAND_HEIGHT, 1, 0, 0, 0, q][None], np.zeros((1, model.nv)),
+            np.tile(q, (1, 3, 1)), (2,))
+    for change in (dict(dt=0.001), dict(joint_limits=False), dict(iterations=4)):
+        with pytest.raises(sim.ModelConfigError, match=next(iter(change))):
+            sim.simulate(*args, sim.SimConfig(**change), backend="c")
+    assert sim.simulate(*args, PHYSICS, backend="c").finite.all()
+
+
+def test_cli_backends_are_sims():
+    from foothold import cli
+
+    assert cli.BACKENDS == sim.BACKENDS

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -226,13 +227,35 @@ def test_benchmark_physics_pass_uses_the_config_contact_settings(monkeypatch, ov
     real = sim.simulate
 
     def spy(*args, **kwargs):
-        seen.append((kwargs["mjx_contacts"], kwargs["mjx_collider"]))
+        seen.append((kwargs["config"].mjx_contacts, kwargs["config"].mjx_collider))
         return real(*args, **kwargs)
 
     monkeypatch.setattr(sim, "simulate", spy)
     bench_trials.bench("c", 2, overrides, end_to_end=False)
-    config = dataclasses.replace(trials.TrialConfig(), **overrides)
-    assert seen and set(seen) == {(config.mjx_contacts, config.mjx_collider)}
+    config = trials.TrialConfig().with_overrides(**overrides)
+    assert seen and set(seen) == {(config.sim.mjx_contacts, config.sim.mjx_collider)}
+
+
+def test_trial_config_nests_its_physics():
+    """TrialConfig holds one SimConfig (``sim``): the model and every backend read their physics
+    from it; ``dt`` is sim's; ``with_overrides`` routes each name to the config that owns it."""
+    config = trials.TrialConfig()
+    assert config.sim == trials.STANCE_PHYSICS and config.dt == config.sim.dt
+    assert (config.sim.joint_limits, config.sim.mjx_contacts, config.sim.mjx_collider) == (False, 2, "surface")
+    changed = config.with_overrides(step_length=0.0, dt=0.001, mjx_contacts=4)
+    assert changed.step_length == 0.0 and changed.dt == 0.001 and changed.sim.mjx_contacts == 4
+    assert changed.sim.mjx_collider == config.sim.mjx_collider and config.sim.mjx_contacts == 2
+    with pytest.raises(trials.TrialError, match="no field"):
+        config.with_overrides(contacts=4)
+    with pytest.raises(ValueError, match="mjx_contacts must be 2 or 4"):
+        config.with_overrides(mjx_contacts=3)
+    with pytest.raises(trials.TrialError, match="at least one time step"):
+        config.with_overrides(hold_s=0.001)
+    with pytest.raises(trials.TrialError, match="SimConfig"):
+        trials.TrialConfig(sim={"dt": 0.002})  # type: ignore[arg-type]
+    model = trials.world_model(config)
+    assert model.opt.timestep == config.dt
+    assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_LIMIT  # stance physics: no joint limits
 
 
 def test_contact_height_of_a_sphere_on_a_plane():

@@ -8,11 +8,58 @@ Each command group has an ``_add_<group>(subparsers)`` that registers its parser
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from typing import Callable, Sequence
 
 # Registered command groups, in the order they appear in --help.
 _GROUPS: list[Callable[[argparse._SubParsersAction], None]] = []
+
+
+class _Default:
+    """The default of a flag that maps onto a config field (or a stage function's keyword): that
+    field's own default, never a copy. argparse keeps this object when the flag is not given and
+    the handler then leaves the field out (:func:`_given`), so the config decides; ``--help``
+    prints the field's value, importing the stage only then, so plain ``foothold --help``
+    imports nothing. ``owner`` is "module:Name" of a config dataclass or a function."""
+
+    def __init__(self, owner: str, name: str, *, sep: str = ",", text: str | None = None):
+        self.owner, self.name, self.sep, self.text = owner, name, sep, text
+
+    def value(self):
+        import dataclasses
+        import importlib
+        import inspect
+
+        module, _, attr = self.owner.partition(":")
+        target = getattr(importlib.import_module(module), attr)
+        if dataclasses.is_dataclass(target):
+            field = {f.name: f for f in dataclasses.fields(target)}[self.name]
+            if field.default_factory is not dataclasses.MISSING:
+                return field.default_factory()
+            return field.default
+        return inspect.signature(target).parameters[self.name].default
+
+    def __str__(self) -> str:
+        if self.text is not None:
+            return self.text
+        value = self.value()
+        return self.sep.join(str(v) for v in value) if isinstance(value, tuple) else str(value)
+
+
+def _given(args: argparse.Namespace, *names: str) -> dict:
+    """The flags among ``names`` that the command line set (tuples for list values)."""
+    given = {}
+    for name in names:
+        value = getattr(args, name)
+        if not isinstance(value, _Default):
+            given[name] = tuple(value) if isinstance(value, list) else value
+    return given
+
+
+# Trial backends of foothold.sim.BACKENDS, spelled out so --help never imports the stage
+# (tests/test_sim.py checks that the two agree).
+BACKENDS = ("auto", "c", "mjx", "warp")
 
 
 def _group(fn: Callable[[argparse._SubParsersAction], None]):
@@ -32,37 +79,47 @@ def _add_terrain(sub: argparse._SubParsersAction) -> None:
     actions = parser.add_subparsers(dest="action", metavar="ACTION")
     actions.required = True
     make = actions.add_parser("make", help="write a terrain as PATH.npy + PATH.json sidecar")
-    make.add_argument("--kind", choices=("rough", "primitive"), default="rough",
-                      help="rough: the paper's §5 mock-up; primitive: one ground primitive patch")
+    make_default = functools.partial(_Default, "foothold.terrain:TerrainMakeConfig")
+    make.add_argument("--kind", choices=("rough", "primitive"), default=make_default("kind"),
+                      help="rough: the paper's §5 mock-up; primitive: one ground primitive patch "
+                           "(default %(default)s)")
     make.add_argument("--out", required=True, help="output PATH.npy (sidecar PATH.json beside it)")
-    make.add_argument("--seed", type=int, default=0, help="rough: generator seed")
-    make.add_argument("--size", type=float, nargs=2, default=(1.6, 1.6), metavar=("X", "Y"),
-                      help="rough: extent in metres (default 1.6 1.6)")
-    make.add_argument("--cell", type=float, default=0.005, help="grid cell in metres (0.005)")
-    make.add_argument("--primitive", choices=TERRAIN_PRIMITIVES, default="step")
-    make.add_argument("--height", type=float, default=0.02, help="primitive: height in metres (0-0.04)")
-    make.add_argument("--rotation", type=float, default=0.0,
-                      help="primitive: rotation in degrees, a multiple of 45, counter-clockwise")
+    make.add_argument("--seed", type=int, default=make_default("seed"),
+                      help="rough: generator seed (default %(default)s)")
+    make.add_argument("--size", type=float, nargs=2, default=make_default("size", sep=" "),
+                      metavar=("X", "Y"), help="rough: extent in metres (default %(default)s)")
+    make.add_argument("--cell", type=float, default=make_default("cell"),
+                      help="grid cell in metres (default %(default)s)")
+    make.add_argument("--primitive", choices=TERRAIN_PRIMITIVES, default=make_default("primitive"),
+                      help="primitive: its kind (default %(default)s)")
+    make.add_argument("--height", type=float, default=make_default("height"),
+                      help="primitive: height in metres, 0-0.04 (default %(default)s)")
+    make.add_argument("--rotation", type=float, default=make_default("rotation"),
+                      help="primitive: rotation in degrees, a multiple of 45, counter-clockwise "
+                           "(default %(default)s)")
     make.set_defaults(func=_cmd_terrain_make)
     show = actions.add_parser("show", help="PNGs of a terrain and its K1-K3 feature maps")
     show.add_argument("--terrain", required=True, help="terrain PATH.npy (with its .json)")
     show.add_argument("--out", required=True, help="output folder (a run folder)")
-    show.add_argument("--f", type=float, nargs=3, default=(1.0, 0.0, 0.0), metavar=("FX", "FY", "FZ"),
-                      help="foot movement vector for K3, world frame (default 1 0 0)")
+    show.add_argument("--f", type=float, nargs=3, metavar=("FX", "FY", "FZ"),
+                      default=_Default("foothold.plots:TerrainShowConfig", "f", sep=" "),
+                      help="foot movement vector for K3, world frame (default %(default)s)")
     show.set_defaults(func=_cmd_terrain_show)
     gallery = actions.add_parser("gallery", help="one PNG of the seven ground primitives")
     gallery.add_argument("--out", required=True, help="output PATH.png")
-    gallery.add_argument("--height", type=float, default=0.03, help="metres (default 0.03)")
-    gallery.add_argument("--rotation", type=int, default=0, help="degrees, multiple of 45")
+    gallery_default = functools.partial(_Default, "foothold.plots:primitive_gallery")
+    gallery.add_argument("--height", type=float, default=gallery_default("height"),
+                         help="metres (default %(default)s)")
+    gallery.add_argument("--rotation", type=int, dest="rotation_deg", default=gallery_default("rotation_deg"),
+                         help="degrees, multiple of 45 (default %(default)s)")
     gallery.set_defaults(func=_cmd_terrain_gallery)
 
 
 def _cmd_terrain_make(args: argparse.Namespace) -> int:
     from foothold import terrain
 
-    config = terrain.TerrainMakeConfig(kind=args.kind, seed=args.seed, size=tuple(args.size),
-                                       cell=args.cell, primitive=args.primitive,
-                                       height=args.height, rotation=args.rotation)
+    config = terrain.TerrainMakeConfig(**_given(args, "kind", "seed", "size", "cell", "primitive",
+                                                "height", "rotation"))
     print(terrain.save_terrain(args.out, terrain.make_terrain(config)))
     return 0
 
@@ -70,7 +127,7 @@ def _cmd_terrain_make(args: argparse.Namespace) -> int:
 def _cmd_terrain_show(args: argparse.Namespace) -> int:
     from foothold import plots
 
-    config = plots.TerrainShowConfig(terrain=args.terrain, out=args.out, f=tuple(args.f))
+    config = plots.TerrainShowConfig(terrain=args.terrain, out=args.out, **_given(args, "f"))
     for path in plots.terrain_show(config):
         print(path)
     return 0
@@ -79,7 +136,7 @@ def _cmd_terrain_show(args: argparse.Namespace) -> int:
 def _cmd_terrain_gallery(args: argparse.Namespace) -> int:
     from foothold import plots
 
-    plots.primitive_gallery(args.out, height=args.height, rotation_deg=args.rotation)
+    plots.primitive_gallery(args.out, **_given(args, "height", "rotation_deg"))
     print(args.out)
     return 0
 
@@ -103,8 +160,9 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     prim.add_argument("--preset", choices=COLLECT_PRESETS, default="quick")
     prim.add_argument("--out", required=True, help="run folder, e.g. runs/sweep_paper")
     prim.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
-    prim.add_argument("--backend", choices=("auto", "c", "mjx"), default="auto",
-                      help="auto: MJX on a GPU, MuJoCo C otherwise")
+    prim.add_argument("--backend", choices=BACKENDS,
+                      default=_Default("foothold.collect:collect_primitives", "backend"),
+                      help="auto: MJX on a GPU, MuJoCo C otherwise (default %(default)s)")
     prim.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     prim.add_argument("--max-shards", type=int, default=None,
                       help="compute at most this many new shards, then stop (resumable)")
@@ -120,15 +178,15 @@ def _cmd_collect_primitives(args: argparse.Namespace) -> int:
     config = collect.preset(args.preset)
     if args.seed is not None:
         config = dataclasses.replace(config, seed=args.seed)
-    out = collect.collect_primitives(config, args.out, resume=args.resume, backend=args.backend,
-                                     max_shards=args.max_shards, progress=not args.no_progress)
+    out = collect.collect_primitives(config, args.out, resume=args.resume, max_shards=args.max_shards,
+                                     progress=not args.no_progress, **_given(args, "backend"))
     print(out)
     return 0
 
 
 # --- fit / score --------------------------------------------------------------------------
 
-FIT_STRATEGIES = ("paper", "cma_es", "simple_ga", "open_es")  # foothold.evolve.STRATEGIES
+FIT_STRATEGIES = ("paper", "cma_es", "simple_ga", "open_es")  # foothold.evolve.STRATEGIES (tested)
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -146,22 +204,35 @@ def _names(text: str) -> tuple[str, ...]:
 @_group
 def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     fit = sub.add_parser("fit", help="learn the decision surface from a dataset (paper §4.2)")
+    run_default = functools.partial(_Default, "foothold.scorer:FitRunConfig")
+    ea_default = functools.partial(_Default, "foothold.evolve:EvolveConfig")
     fit.add_argument("--data", required=True, help="dataset run folder, e.g. runs/sweep_paper")
     fit.add_argument("--out", required=True, help="fit run folder, e.g. runs/fit_paper")
-    fit.add_argument("--features", type=_names, default=("k1", "k2", "k3"), help="e.g. k1,k2 or k1,k2,k3")
-    fit.add_argument("--strategy", choices=FIT_STRATEGIES, default="paper")
-    fit.add_argument("--population", type=int, default=256)
-    fit.add_argument("--generations", type=int, default=300)
-    fit.add_argument("--genes", type=_ints, default=(4, 6, 8, 10, 12), help="candidate m, e.g. 4,8,12")
-    fit.add_argument("--selection", choices=("heldout", "aic"), default="heldout")
-    fit.add_argument("--cell-weights", choices=("uniform", "count", "sqrt_count"), default="uniform",
-                     help="pf point weights in the fit (uniform: the paper)")
-    fit.add_argument("--bins", type=int, default=12, help="cell-means grid bins per feature")
-    fit.add_argument("--min-count", type=int, default=3, help="samples needed per pf cell")
-    fit.add_argument("--refine-steps", type=int, default=300, help="optax steps (0: no refinement)")
-    fit.add_argument("--threshold-quantile", type=float, default=0.9,
-                     help="Q threshold (weak footholds) = this quantile of the pf slippage")
-    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--features", type=_names, default=run_default("features"),
+                     help="e.g. k1,k2 or k1,k2,k3 (default %(default)s)")
+    fit.add_argument("--strategy", choices=FIT_STRATEGIES, default=ea_default("strategy"),
+                     help="EA strategy (default %(default)s)")
+    fit.add_argument("--population", type=int, default=ea_default("population"),
+                     help="genomes per generation (default %(default)s)")
+    fit.add_argument("--generations", type=int, default=ea_default("generations"),
+                     help="(default %(default)s)")
+    fit.add_argument("--genes", type=_ints, dest="n_genes", default=ea_default("n_genes"),
+                     help="candidate m, e.g. 4,8,12 (default %(default)s)")
+    fit.add_argument("--selection", choices=("heldout", "aic"), default=ea_default("selection"),
+                     help="how m is chosen (default %(default)s)")
+    fit.add_argument("--cell-weights", choices=("uniform", "count", "sqrt_count"),
+                     default=ea_default("cell_weights"),
+                     help="pf point weights in the fit (uniform: the paper; default %(default)s)")
+    fit.add_argument("--bins", type=int, default=ea_default("bins"),
+                     help="cell-means grid bins per feature (default %(default)s)")
+    fit.add_argument("--min-count", type=int, default=ea_default("min_count"),
+                     help="samples needed per pf cell (default %(default)s)")
+    fit.add_argument("--refine-steps", type=int, default=ea_default("refine_steps"),
+                     help="optax steps, 0: no refinement (default %(default)s)")
+    fit.add_argument("--threshold-quantile", type=float, default=run_default("threshold_quantile"),
+                     help="Q threshold (weak footholds) = this quantile of the pf slippage "
+                          "(default %(default)s)")
+    fit.add_argument("--seed", type=int, default=ea_default("seed"), help="(default %(default)s)")
     fit.add_argument("--no-progress", action="store_true", help="no progress bar")
     fit.set_defaults(func=_cmd_fit)
 
@@ -169,25 +240,24 @@ def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     score.add_argument("--terrain", required=True, help="terrain .npy (with its .json sidecar)")
     score.add_argument("--scorer", required=True, help="scorer.json written by `foothold fit`")
     score.add_argument("--out", required=True, help="output folder")
-    score.add_argument("--f", type=_floats, default=(-0.04, 0.0, 0.0),
-                       help="foot movement in stance fx,fy,fz (world frame, m)")
-    score.add_argument("--center", type=_floats, default=None, help="local map centre x,y (m)")
-    score.add_argument("--leg", default="LF", help="leg whose workspace excludes cells")
+    score_default = functools.partial(_Default, "foothold.scorer:ScoreRunConfig")
+    score.add_argument("--f", type=_floats, default=score_default("f"),
+                       help="foot movement in stance fx,fy,fz (world frame, m; default %(default)s)")
+    score.add_argument("--center", type=_floats, default=score_default("center", text="the terrain's centre"),
+                       help="local map centre x,y (m; default %(default)s)")
+    score.add_argument("--leg", default=score_default("leg"),
+                       help="leg whose workspace excludes cells (default %(default)s)")
     score.set_defaults(func=_cmd_score)
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
     from foothold import evolve, scorer
 
-    config = scorer.FitRunConfig(
-        data=args.data, features=args.features, threshold_quantile=args.threshold_quantile,
-        evolve=evolve.EvolveConfig(
-            strategy=args.strategy, population=args.population, generations=args.generations,
-            n_genes=args.genes, selection=args.selection, cell_weights=args.cell_weights,
-            bins=args.bins, min_count=args.min_count,
-            refine_steps=args.refine_steps, seed=args.seed,
-        ),
-    )
+    ea = evolve.EvolveConfig(**_given(args, "strategy", "population", "generations", "n_genes",
+                                      "selection", "cell_weights", "bins", "min_count",
+                                      "refine_steps", "seed"))
+    config = scorer.FitRunConfig(data=args.data, evolve=ea,
+                                 **_given(args, "features", "threshold_quantile"))
     fitted = scorer.fit_run(config, args.out, progress=not args.no_progress)
     meta = fitted.surface.metadata
     print(f"{args.out}: m = {meta['n_genes']}, train MAE {meta['train_mae']:.4g}, "
@@ -198,14 +268,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 def _cmd_score(args: argparse.Namespace) -> int:
     from foothold import scorer
 
-    config = scorer.ScoreRunConfig(terrain=args.terrain, scorer=args.scorer, f=args.f,
-                                   center=args.center, leg=args.leg)
+    config = scorer.ScoreRunConfig(terrain=args.terrain, scorer=args.scorer,
+                                   **_given(args, "f", "center", "leg"))
     result = scorer.score_run(config, args.out)
     print(f"{args.out}: foothold at local-map cell {result.best_rc[0].tolist()}, Q = {float(result.best_q[0]):.4g}")
     return 0
 
 
 # --- run (the whole pipeline) -------------------------------------------------------------
+
+PIPELINE_PRESETS = ("quick", "paper", "gpu")  # foothold.pipeline.presets() (tests/test_pipeline.py)
 
 
 @_group
@@ -215,14 +287,17 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         description="Terrain K1-K3 maps -> primitive stance-trial sweep -> EA fit of the decision "
                     "surface -> foothold scoring of the rough terrain; one run folder per stage "
                     "under --out and a summary.json.")
-    parser.add_argument("--preset", choices=("quick", "paper", "gpu"), default="quick",
-                        help="quick: ~2 min on a 2-core CPU; paper: 5,600 trials; gpu: 35,840 trials")
+    preset_default = functools.partial(_Default, "foothold.pipeline:PipelineConfig", text="the preset's")
+    parser.add_argument("--preset", choices=PIPELINE_PRESETS, default="quick",
+                        help="quick: 32 trials and a small EA (README: its time on a 2-core CPU); "
+                             "paper: 5,600 trials; gpu: 35,840 trials (default quick)")
     parser.add_argument("--out", default="runs/quick", help="run folder (default runs/quick)")
-    parser.add_argument("--backend", choices=("auto", "c", "mjx", "warp"), default="auto",
-                        help="trial backend: auto = MuJoCo C on CPU, MJX on a GPU")
-    parser.add_argument("--features", type=_names, default=("k1", "k2", "k3"),
-                        help="features of the decision surface: k1,k2 or k1,k2,k3")
-    parser.add_argument("--terrain", default=None, help="terrain PATH.npy to score (default: checked-in mock-up)")
+    parser.add_argument("--backend", choices=BACKENDS, default=preset_default("backend"),
+                        help="trial backend: auto = MuJoCo C on CPU, MJX on a GPU (default %(default)s)")
+    parser.add_argument("--features", type=_names, default=preset_default("features"),
+                        help="features of the decision surface: k1,k2 or k1,k2,k3 (default %(default)s)")
+    parser.add_argument("--terrain", default=preset_default("terrain", text="the checked-in mock-up"),
+                        help="terrain PATH.npy to score (default %(default)s)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     parser.set_defaults(func=_cmd_run)
 
@@ -233,11 +308,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from foothold import pipeline
 
-    config = pipeline.preset(args.preset)
-    changes = {"backend": args.backend, "features": args.features}
-    if args.terrain is not None:
-        changes["terrain"] = args.terrain
-    summary = pipeline.run_pipeline(dataclasses.replace(config, **changes), args.out, resume=args.resume)
+    config = dataclasses.replace(pipeline.preset(args.preset), **_given(args, "backend", "features", "terrain"))
+    summary = pipeline.run_pipeline(config, args.out, resume=args.resume)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -158,7 +158,8 @@ def shard_rows(n_trials: int, shard_trials: int, index: int) -> tuple[np.ndarray
     return rows, np.arange(shard_trials) < real.size
 
 
-def shard_arrays(plan: SweepPlan, rows: np.ndarray, valid: np.ndarray, batch: Any, result: Any) -> dict[str, np.ndarray]:
+def shard_arrays(plan: SweepPlan, rows: np.ndarray, valid: np.ndarray, batch: trials.TrialBatch,
+                 result: trials.TrialResult) -> dict[str, np.ndarray]:
     """Shard fields (dataset.TRIAL_FIELDS) from the plan rows and their trial results.
 
     A sample with a NaN/Inf anywhere in its results is flagged ``nonfinite`` (if run_trials
@@ -193,7 +194,7 @@ def resolve_backend(config: SweepConfig, backend: str = "auto") -> SweepConfig:
     return dataclasses.replace(config, trial=dataclasses.replace(config.trial, backend=name))
 
 
-RunBatch = Callable[[Any, Any], Any]  # (TrialBatch, TrialConfig) -> TrialResult
+RunBatch = Callable[[trials.TrialBatch, trials.TrialConfig], trials.TrialResult]
 
 _DETERMINISTIC_XLA_FLAG = "--xla_gpu_deterministic_ops=true"
 

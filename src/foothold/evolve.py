@@ -71,7 +71,7 @@ class EvolveConfig:
     min_count: int = 3
     seed: int = 0
 
-    def validate(self) -> "EvolveConfig":
+    def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
             raise EvolveError(f"unknown strategy {self.strategy!r}; choose from {STRATEGIES}")
         if self.cell_weights not in CELL_WEIGHTS:
@@ -92,7 +92,6 @@ class EvolveConfig:
             raise EvolveError("a_bound and b_max must be > 0, mutation_rate in [0, 1]")
         if not 0 <= self.elite < self.population or self.tournament < 1:
             raise EvolveError("elite must be in [0, population) and tournament >= 1")
-        return self
 
 
 # --- the paper's GA on the ask/tell interface ----------------------------------------------
@@ -313,7 +312,6 @@ def evolve(
     """
     from tqdm.auto import tqdm
 
-    config.validate()
     n_genes = n_active if n_genes is None else n_genes
     d = data.levels.shape[0]
     n_chunks = -(-config.generations // config.chunk)
@@ -413,7 +411,6 @@ def fit_pf(
 ) -> DecisionSurface:
     """EA over the basis for every candidate m, selection by held-out error or AIC, optional
     optax refinement, final float64 least squares on the training cells."""
-    config.validate()
     if len(pf.edges) != len(bounds.low):
         raise EvolveError(f"pf has {len(pf.edges)} features, bounds {len(bounds.low)}")
     key = jax.random.key(config.seed) if key is None else key
@@ -489,7 +486,6 @@ def fit_decision_surface(
     checkpoint_dir: str | Path | None = None, progress: bool = True,
 ) -> DecisionSurface:
     """Learns P(K) from samples (paper §4.2): cell means pf of the cloud, then ``fit_pf``."""
-    config.validate()
     pf, bounds = prepare_pf(K, r, config)
     surface = fit_pf(pf, bounds, config, key=key, checkpoint_dir=checkpoint_dir, progress=progress)
     surface.metadata["n_samples"] = int(pf.count.sum())

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from foothold import runs
+from foothold.evolve import EvolveConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_TERRAIN = REPO_ROOT / "terrains" / "rough_default.npy"
@@ -36,15 +37,24 @@ class PipelineError(ValueError):
 class PipelineConfig:
     sweep: str = "quick"  # foothold.collect.PRESETS name
     features: tuple[str, ...] = ("k1", "k2", "k3")
-    evolve: Any = None  # foothold.evolve.EvolveConfig; None: its defaults
+    evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
     terrain: str = str(DEFAULT_TERRAIN)
     backend: str = "auto"  # trial backend: auto (MuJoCo C on CPU, MJX on GPU), c, mjx, warp
     f: tuple[float, float, float] = (-0.04, 0.0, 0.0)  # stance foot movement for the maps, m
 
+    def __post_init__(self):
+        from foothold import collect, scorer, sim
 
-def _presets() -> dict[str, PipelineConfig]:
-    from foothold.evolve import EvolveConfig
+        collect.preset(self.sweep)  # SweepConfigError for an unknown preset name
+        scorer.check_features(self.features)
+        if not isinstance(self.evolve, EvolveConfig):
+            raise PipelineError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
+        if self.backend not in sim.BACKENDS:
+            raise PipelineError(f"backend must be one of {sim.BACKENDS}, got {self.backend!r}")
 
+
+def presets() -> dict[str, PipelineConfig]:
+    """The named pipeline configs (`foothold run --preset NAME`)."""
     return {
         # A couple of minutes on a 2-core CPU: 32 trials, a small EA.
         "quick": PipelineConfig(
@@ -59,10 +69,10 @@ def _presets() -> dict[str, PipelineConfig]:
 
 
 def preset(name: str) -> PipelineConfig:
-    presets = _presets()
-    if name not in presets:
-        raise PipelineError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
-    return presets[name]
+    registry = presets()
+    if name not in registry:
+        raise PipelineError(f"unknown preset {name!r}; choose one of {sorted(registry)}")
+    return registry[name]
 
 
 def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False,
@@ -78,10 +88,6 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
     if not Path(config.terrain).exists():
         raise PipelineError(f"terrain {config.terrain} not found")
     terrain = load_terrain(config.terrain)
-    scorer.check_features(config.features)
-    if config.evolve is not None:
-        config.evolve.validate()
-    collect.preset(config.sweep)
     root = runs.prepare_run(out, config, kind="pipeline", resume=True)
     timings: dict[str, float] = {}
 

@@ -23,7 +23,7 @@ import io
 import json
 import os
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +32,7 @@ import numpy as np
 from foothold import runs
 from foothold.basis import DecisionSurface, Genes, surface_values, within_bounds
 from foothold.dataset import STATUS
+from foothold.evolve import EvolveConfig
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
 LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)
@@ -103,6 +104,10 @@ class ScorerConfig:
     q_threshold: float = np.inf  # P (the support part of Q) above this: weak foothold, excluded
     bounds_tolerance: float = 0.0  # share of each feature's learned range allowed outside it
 
+    def __post_init__(self):
+        if not (np.isfinite(self.k) and self.k >= 0):
+            raise ScorerFormatError(f"k must be finite and >= 0, got {self.k}")
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scorer:
@@ -117,8 +122,6 @@ class Scorer:
             raise ScorerFormatError(f"features {self.features} do not match the surface's "
                                     f"{self.surface.n_features} inputs")
         check_features(self.features)
-        if not (np.isfinite(self.config.k) and self.config.k >= 0):
-            raise ScorerFormatError(f"k must be finite and >= 0, got {self.config.k}")
 
     def _surface_arrays(self):
         """float64 device copies of the surface, made once (call inside enable_x64)."""
@@ -255,15 +258,16 @@ def local_maps(z, cell: float, centers_rc, f, *, size: int = LOCAL_MAP):
 class FitRunConfig:
     data: str  # dataset run folder (foothold.dataset.load_samples)
     features: tuple[str, ...] = ("k1", "k2", "k3")
-    evolve: Any = None  # foothold.evolve.EvolveConfig; None: its defaults
+    evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
     threshold_quantile: float = 0.9  # Q threshold = this quantile of the pf slippage means
     k: float = K_DISTANCE
 
-
-def _evolve_config(config: FitRunConfig):
-    from foothold.evolve import EvolveConfig
-
-    return config.evolve if config.evolve is not None else EvolveConfig()
+    def __post_init__(self):
+        check_features(self.features)
+        if not isinstance(self.evolve, EvolveConfig):
+            raise ScorerFormatError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
+        if not 0 < self.threshold_quantile <= 1:
+            raise ScorerFormatError(f"threshold_quantile must be in (0, 1], got {self.threshold_quantile}")
 
 
 def samples_matrix(samples, features: tuple[str, ...]):
@@ -280,10 +284,7 @@ def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = Tr
     """Fits a scorer on a dataset run and writes scorer.json, fit.json, pf.npz and Fig. 7."""
     from foothold import dataset, evolve, plots
 
-    check_features(config.features)
-    if not 0 < config.threshold_quantile <= 1:
-        raise ScorerFormatError(f"threshold_quantile must be in (0, 1], got {config.threshold_quantile}")
-    evolve_config = _evolve_config(config).validate()
+    evolve_config = config.evolve
     samples = dataset.load_samples(config.data)
     out = runs.prepare_run(out, config, kind="fit", resume=True)
     K, r = samples_matrix(samples, config.features)
@@ -338,6 +339,13 @@ class ScoreRunConfig:
     leg: str = "LF"  # whose workspace excludes cells (foothold.robot.reachable_mask)
     trunk_height: float | None = None  # m above the ground at the centre; None: robot.STAND_HEIGHT
 
+    def __post_init__(self):
+        from foothold import features, robot
+
+        if self.leg not in robot.LEGS:
+            raise ScorerFormatError(f"unknown leg {self.leg!r}; expected one of {robot.LEGS}")
+        features.check_f(self.f)  # FeatureError for a zero or non-finite movement vector
+
 
 def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
     """Q map of a whole terrain (K4 = 0) and the assessment of one leg's local map (Fig. 8)."""
@@ -346,9 +354,7 @@ def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
 
     scorer = Scorer.load(config.scorer)
     terrain = load_terrain(config.terrain)
-    if config.leg not in robot.LEGS:
-        raise ScorerFormatError(f"unknown leg {config.leg!r}; expected one of {robot.LEGS}")
-    f = features.check_f(config.f).astype(np.float64)  # FeatureError before anything is written
+    f = features.check_f(config.f).astype(np.float64)
     rows, cols = terrain.z.shape
     cx, cy = config.center if config.center is not None else terrain.center
     center_rc = terrain.cell_of(np.array([[cx, cy]]))

@@ -54,6 +54,10 @@ class BackendError(ValueError):
     """Unknown backend or one that is not available here (e.g. warp not installed)."""
 
 
+class ModelConfigError(ValueError):
+    """A model and the SimConfig passed beside it disagree (it was built from another config)."""
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class SimConfig:
     """Physics settings of the trial scene (see docs/design/physics.md for the measurements)."""
@@ -192,14 +196,15 @@ def foot_sensor_slices(model: mujoco.MjModel) -> np.ndarray:
 
 
 def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0: np.ndarray,
-             ctrl: np.ndarray, marks: tuple[int, ...], backend: str = "auto", *,
-             mjx_contacts: int = SimConfig.mjx_contacts,
-             mjx_collider: str = SimConfig.mjx_collider) -> Recording:
+             ctrl: np.ndarray, marks: tuple[int, ...], config: SimConfig,
+             backend: str = "auto") -> Recording:
     """Rolls out ``B`` worlds: hfield data ``(B, nhfield)``, initial ``qpos0 (B, nq)``,
     ``qvel0 (B, nv)``, joint targets ``ctrl (B, T, nu)``; records at step indices ``marks``.
-    ``mjx_contacts``, ``mjx_collider``: contacts per foot-terrain pair and the sphere-hfield test
-    in MJX-JAX (foothold.mjx_collision; MuJoCo C keeps its own)."""
+    ``config`` is the physics ``model`` was built with (:func:`build_model`); MJX-JAX also takes
+    its contacts per foot-terrain pair and sphere-hfield test from it (foothold.mjx_collision;
+    MuJoCo C keeps its own)."""
     backend = resolve_backend(backend)
+    check_model_config(model, config)
     ctrl = np.asarray(ctrl, np.float32)
     n_world, n_steps, _ = ctrl.shape
     marks = tuple(int(k) for k in marks)
@@ -210,7 +215,22 @@ def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0
     if backend == "c":
         return _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks)
     return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl="jax" if backend == "mjx" else "warp",
-                         contacts=mjx_contacts, collider=mjx_collider)
+                         contacts=config.mjx_contacts, collider=config.mjx_collider)
+
+
+def check_model_config(model: mujoco.MjModel, config: SimConfig) -> None:
+    """Raises :class:`ModelConfigError` naming the first solver option in which ``model``
+    differs from ``config`` (a model built with another physics config than the one passed)."""
+    limits_on = not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_LIMIT
+    cone = "pyramidal" if model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL else "elliptic"
+    built = dict(dt=model.opt.timestep, iterations=model.opt.iterations,
+                 ls_iterations=model.opt.ls_iterations, tolerance=model.opt.tolerance,
+                 impratio=model.opt.impratio, cone=cone, joint_limits=limits_on)
+    for name, value in built.items():
+        want = getattr(config, name)
+        if value != want and not (isinstance(want, float) and np.isclose(value, want, rtol=1e-12, atol=0)):
+            raise ModelConfigError(f"the model was built with {name} = {value!r}, the SimConfig "
+                                   f"passed has {want!r}; build it from the same config")
 
 
 # --- MuJoCo C --------------------------------------------------------------------------------

@@ -490,15 +490,18 @@ class TerrainMakeConfig:
     height: float = 0.02  # primitive, m
     rotation: float = 0.0  # primitive, deg
 
+    def __post_init__(self):
+        if self.kind not in ("rough", "primitive"):
+            raise TerrainError(f"unknown terrain kind {self.kind!r}; expected 'rough' or 'primitive'")
+        validate_cell(self.cell)
+
 
 def make_terrain(config: TerrainMakeConfig) -> Terrain:
     """Builds the terrain ``config`` describes, centred on the world origin."""
     if config.kind == "rough":
         return rough_terrain(config.seed, config.size, cell=config.cell)
-    if config.kind == "primitive":
-        z = primitive(config.primitive, config.height, config.rotation, cell=config.cell)
-        half = -(z.shape[0] // 2) * validate_cell(config.cell)
-        return Terrain(z=z, cell=config.cell, origin=(half, half),
-                       params={"generator": "primitive", "primitive": config.primitive,
-                               "height": config.height, "rotation": config.rotation})
-    raise TerrainError(f"unknown terrain kind {config.kind!r}; expected 'rough' or 'primitive'")
+    z = primitive(config.primitive, config.height, config.rotation, cell=config.cell)
+    half = -(z.shape[0] // 2) * config.cell
+    return Terrain(z=z, cell=config.cell, origin=(half, half),
+                   params={"generator": "primitive", "primitive": config.primitive,
+                           "height": config.height, "rotation": config.rotation})

@@ -61,9 +61,19 @@ class TrialError(ValueError):
     """A trial batch or configuration is malformed."""
 
 
+# The physics of the stance trials: MuJoCo's solver defaults (sim.SimConfig) with the three MJX-JAX
+# throughput settings of docs/design/physics.md §6: the 18 joint-limit rows are never active in a
+# stance trial, and two contacts per foot with the triangle ("surface") collider keep MJX close to
+# MuJoCo C over the 280-trial parity sample.
+STANCE_PHYSICS = sim.SimConfig(joint_limits=False, mjx_contacts=2, mjx_collider="surface")
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TrialConfig:
-    dt: float = 0.002  # s
+    """One stance trial: its phases and thresholds, and the physics it runs with (``sim``, the
+    one physics config: ``dt`` and every solver or contact setting live there)."""
+
+    sim: sim.SimConfig = STANCE_PHYSICS
     step_length: float = 0.04  # m, commanded trunk displacement per loaded phase
     height: float = robot.STAND_HEIGHT  # m, trunk centre over the mean foothold height
     lift: float = 0.02  # m, swing-foot clearance above its foothold
@@ -75,25 +85,11 @@ class TrialConfig:
     reload_s: float = 0.1
     fell_drop: float = 0.03  # m, trunk this much below ``height`` over its loaded feet: fell
     fell_tilt_deg: float = 30.0
-    friction: float = sim.SimConfig.friction
-    solref: tuple[float, float] = sim.SimConfig.solref
-    solimp: tuple[float, float, float] = sim.SimConfig.solimp
-    cone: str = sim.SimConfig.cone
-    impratio: float = sim.SimConfig.impratio
-    iterations: int = sim.SimConfig.iterations
-    ls_iterations: int = sim.SimConfig.ls_iterations
-    tolerance: float = sim.SimConfig.tolerance
-    # The three MJX-JAX throughput settings (docs/design/physics.md §6): the 18 joint-limit rows are
-    # never active in a stance trial (C: same statuses, slippage within 1e-6), two contacts per
-    # foot and the triangle collider keep MJX-vs-C rho 0.992 over the 280-trial sample; together
-    # 1.7x the MJX env-steps/s on one H200 at batch 16,384 (1,384,000 against 797,000) and 2.0x
-    # on a 2-core CPU at batch 64 (7,051 against 3,457).
-    joint_limits: bool = False
-    mjx_contacts: int = 2
-    mjx_collider: str = "surface"
     backend: str = "auto"
 
     def __post_init__(self):
+        if not isinstance(self.sim, sim.SimConfig):
+            raise TrialError(f"sim must be a foothold.sim.SimConfig, got {type(self.sim).__name__}")
         for name in ("settle_s", "lift_s", "move_s", "hold_s", "lower_s", "reload_s"):
             if not getattr(self, name) >= self.dt:
                 raise TrialError(f"{name} must be at least one time step ({self.dt} s)")
@@ -103,14 +99,26 @@ class TrialConfig:
             raise TrialError(f"lift must be in (0, 0.05] m, got {self.lift}")
         if self.backend not in sim.BACKENDS:
             raise TrialError(f"backend must be one of {sim.BACKENDS}, got {self.backend!r}")
-        self.sim_config()  # validates the physics fields
 
-    def sim_config(self) -> sim.SimConfig:
-        return sim.SimConfig(dt=self.dt, friction=self.friction, solref=tuple(self.solref),
-                             solimp=tuple(self.solimp), cone=self.cone, impratio=self.impratio,
-                             iterations=self.iterations, ls_iterations=self.ls_iterations,
-                             tolerance=self.tolerance, joint_limits=self.joint_limits,
-                             mjx_contacts=self.mjx_contacts, mjx_collider=self.mjx_collider)
+    @property
+    def dt(self) -> float:
+        """Time step, s (``sim.dt``)."""
+        return self.sim.dt
+
+    def with_overrides(self, **changes) -> "TrialConfig":
+        """A copy with ``changes`` applied, each named by a field of this config or of its
+        physics (``sim``): ``with_overrides(step_length=0.0, mjx_contacts=4)``. Unknown names
+        raise TrialError listing both configs' fields; values are checked by their config."""
+        own = {f.name for f in dataclasses.fields(self)} - {"sim"}
+        physics = {f.name for f in dataclasses.fields(sim.SimConfig)}
+        if unknown := sorted(set(changes) - own - physics):
+            raise TrialError(f"TrialConfig has no field {unknown}; fields: {sorted(own)}, "
+                             f"and of its sim (SimConfig): {sorted(physics)}")
+        physics_changes = {k: v for k, v in changes.items() if k in physics}
+        trial_changes = {k: v for k, v in changes.items() if k in own}
+        if physics_changes:
+            trial_changes["sim"] = dataclasses.replace(self.sim, **physics_changes)
+        return dataclasses.replace(self, **trial_changes)
 
     def phase_steps(self) -> dict[str, int]:
         """Steps per phase, in order."""
@@ -298,17 +306,16 @@ def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndar
 def world_model(config: TrialConfig):
     """The MuJoCo model of one trial world (WORLD_SHAPE cells of WORLD_CELL from WORLD_ORIGIN)
     with ``config``'s physics; cached by ``sim.build_model``, treat as read-only."""
-    return sim.build_model(WORLD_SHAPE, WORLD_CELL, WORLD_ORIGIN, config.sim_config())
+    return sim.build_model(WORLD_SHAPE, WORLD_CELL, WORLD_ORIGIN, config.sim)
 
 
 def rollout(model, hfield: np.ndarray, plan: TrialPlan, config: TrialConfig,
             qvel0: np.ndarray) -> sim.Recording:
     """The physics of ``run_trials``: the planned servo targets rolled out over the worlds'
-    ``sim.hfield_batch`` data on ``config.backend`` with the config's MJX contact settings
+    ``sim.hfield_batch`` data on ``config.backend`` with the config's physics ``config.sim``
     (benchmarks time this call)."""
-    return sim.simulate(model, hfield, plan.qpos0, qvel0, plan.ctrl,
-                        plan.marks, backend=sim.resolve_backend(config.backend),
-                        mjx_contacts=config.mjx_contacts, mjx_collider=config.mjx_collider)
+    return sim.simulate(model, hfield, plan.qpos0, qvel0, plan.ctrl, plan.marks, config=config.sim,
+                        backend=sim.resolve_backend(config.backend))
 
 
 def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
