@@ -85,6 +85,13 @@ def main():
         for leg in r.LEGS for k, j in enumerate(r.JOINTS))
     feet = "\n".join(f'    <framepos name="foot_{leg}" objtype="site" objname="foot_{leg}"/>'
                      for leg in r.LEGS)
+    # foot centre velocity, foot-body angular velocity (world frame) and the deepest contact,
+    # for the sliding at the contact (foothold.contact)
+    feet += "\n" + "\n".join(
+        f'    <framelinvel name="foot_{leg}_vel" objtype="site" objname="foot_{leg}"/>\n'
+        f'    <frameangvel name="foot_{leg}_angvel" objtype="site" objname="foot_{leg}"/>\n'
+        f'    <contact name="foot_{leg}_contact" geom1="{leg}_foot" data="found normal" '
+        f'reduce="mindist" num="1"/>' for leg in r.LEGS)
     tx, ty, tz = r.TRUNK_HALF
     xml = TEMPLATE.format(kp=f"{r.SERVO_KP:g}", kv=f"{r.SERVO_KV:g}", tau=f"{r.SERVO_TORQUE:g}",
                           armature=f"{r.SERVO_ARMATURE:g}", foot=f"{r.FOOT_RADIUS:g}",

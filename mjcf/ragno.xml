@@ -142,6 +142,24 @@
     <framepos name="foot_RF" objtype="site" objname="foot_RF"/>
     <framepos name="foot_RM" objtype="site" objname="foot_RM"/>
     <framepos name="foot_RR" objtype="site" objname="foot_RR"/>
+    <framelinvel name="foot_LF_vel" objtype="site" objname="foot_LF"/>
+    <frameangvel name="foot_LF_angvel" objtype="site" objname="foot_LF"/>
+    <contact name="foot_LF_contact" geom1="LF_foot" data="found normal" reduce="mindist" num="1"/>
+    <framelinvel name="foot_LM_vel" objtype="site" objname="foot_LM"/>
+    <frameangvel name="foot_LM_angvel" objtype="site" objname="foot_LM"/>
+    <contact name="foot_LM_contact" geom1="LM_foot" data="found normal" reduce="mindist" num="1"/>
+    <framelinvel name="foot_LR_vel" objtype="site" objname="foot_LR"/>
+    <frameangvel name="foot_LR_angvel" objtype="site" objname="foot_LR"/>
+    <contact name="foot_LR_contact" geom1="LR_foot" data="found normal" reduce="mindist" num="1"/>
+    <framelinvel name="foot_RF_vel" objtype="site" objname="foot_RF"/>
+    <frameangvel name="foot_RF_angvel" objtype="site" objname="foot_RF"/>
+    <contact name="foot_RF_contact" geom1="RF_foot" data="found normal" reduce="mindist" num="1"/>
+    <framelinvel name="foot_RM_vel" objtype="site" objname="foot_RM"/>
+    <frameangvel name="foot_RM_angvel" objtype="site" objname="foot_RM"/>
+    <contact name="foot_RM_contact" geom1="RM_foot" data="found normal" reduce="mindist" num="1"/>
+    <framelinvel name="foot_RR_vel" objtype="site" objname="foot_RR"/>
+    <frameangvel name="foot_RR_angvel" objtype="site" objname="foot_RR"/>
+    <contact name="foot_RR_contact" geom1="RR_foot" data="found normal" reduce="mindist" num="1"/>
   </sensor>
   <keyframe>
     <key name="stand" qpos="0 0 0.06 1 0 0 0 0.00000000 0.57300270 -2.11081052 0.00000000 0.57369792 -2.13108253 0.00000000 0.57300270 -2.11081052 0.00000000 0.57300270 -2.11081052 0.00000000 0.57369792 -2.13108253 0.00000000 0.57300270 -2.11081052" ctrl="0.00000000 0.57300270 -2.11081052 0.00000000 0.57369792 -2.13108253 0.00000000 0.57300270 -2.11081052 0.00000000 0.57300270 -2.11081052 0.00000000 0.57369792 -2.13108253 0.00000000 0.57300270 -2.11081052"/>

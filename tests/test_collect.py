@@ -67,12 +67,21 @@ def test_plan_covers_every_variant_direction_and_the_primitive():
         assert plan.height[row] == np.float32(height) and plan.rotation[row] == rotation
     np.testing.assert_allclose(np.linalg.norm(plan.direction, axis=-1), 1.0, rtol=1e-6)
     assert np.abs(plan.offset).max() <= config.offset_extent
-    # Latin hypercube per variant: each of the n strata along x and y is hit exactly once.
+    # a foot is sent to a cell: offsets lie on the 5 mm grid of the primitive's cells
+    cell = trials.WORLD_CELL
+    np.testing.assert_allclose(plan.offset / cell, np.round(plan.offset / cell), atol=1e-4)
+    # Latin hypercube per variant, rounded to the cells: each of the n strata along x and y is
+    # hit once, so every cell column gets the strata it covers (half a cell's worth at the two
+    # ends of the square), whatever the seed.
     feet = plan.offset[plan.variant == 5].reshape(-1, 2)
     n = feet.shape[0]
+    per_cell = n * cell / (2 * config.offset_extent)
+    n_cells = int(round(2 * config.offset_extent / cell)) + 1
+    expected = np.full(n_cells, per_cell)
+    expected[[0, -1]] = per_cell / 2
     for axis in range(2):
-        strata = np.floor((feet[:, axis] / config.offset_extent + 1.0) / 2.0 * n).astype(int)
-        assert sorted(strata) == list(range(n))
+        index = np.round((feet[:, axis] + config.offset_extent) / cell).astype(int)
+        np.testing.assert_array_equal(np.bincount(index, minlength=n_cells), expected)
 
 
 def test_plan_is_seeded():

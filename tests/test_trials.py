@@ -12,7 +12,8 @@ import pytest
 from foothold import robot, sim, trials
 from foothold.terrain import TerrainError
 
-FLAT_SLIPPAGE_MAX = 0.2  # slippage / |f| of feet on flat ground (prototype median 0.06)
+FLAT_SLIPPAGE_MAX = 0.02  # slippage / |f| of any foot on flat ground (sliding at the contact)
+FLAT_SLIPPAGE_MEDIAN_MAX = 0.01  # ... their median: no rolling floor (centre displacement: 0.06)
 PARITY_SPEARMAN_MIN = 0.9
 PARITY_MEDIAN_DIFF_MAX = 0.2  # of the median slippage
 
@@ -44,15 +45,23 @@ def test_result_contract(small_batch, c_result):
     assert r.status.shape == (n, 6) and r.status.dtype == np.int8
     config = trials.TrialConfig()
     assert r.steps_simulated == n * sum(config.phase_steps().values())
+    for name in ("sliding", "sliding_path", "rest_offset", "cell_height"):
+        assert getattr(r, name).shape == (n, 6), name
+    assert r.target.shape == (n, 6, 3) and r.terrain_features.shape == (n, 6, 3)
+    # slippage is the sliding at the contact over |f|; its path is at least as long
+    np.testing.assert_allclose(r.slippage, r.sliding / np.linalg.norm(r.f, axis=-1), rtol=1e-5)
+    assert np.all(r.sliding_path >= r.sliding - 1e-9)
+    # every foot is sent to the centre of its cell, at the height where the sphere rests there
+    cells = trials.world_xy_to_rc(small_batch.footholds)
+    np.testing.assert_allclose(r.target[..., :2], trials.world_rc_to_xy(cells), atol=1e-9)
+    np.testing.assert_allclose(r.target[..., 2], trials.resting_heights(small_batch.heights, r.target[..., :2]))
+    np.testing.assert_allclose(r.rest_offset, np.linalg.norm(r.p_start - r.target, axis=-1), rtol=1e-6)
+    # K4 = distance from the nominal foothold (of the foothold cell's centre), m
     np.testing.assert_allclose(
-        r.slippage, np.linalg.norm(r.p_end - r.p_start, axis=-1) / np.linalg.norm(r.f, axis=-1),
-        rtol=1e-5)
-    # K4 = distance from the nominal foothold, m
-    np.testing.assert_allclose(
-        r.features[..., 3], np.linalg.norm(small_batch.footholds - robot.NOMINAL_XY, axis=-1), atol=1e-6)
+        r.features[..., 3], np.linalg.norm(r.target[..., :2] - robot.NOMINAL_XY, axis=-1), atol=1e-6)
     # on flat ground the feet start their loaded phase on their footholds (on a peak's flank
     # they may already have slid off while the robot settled: that is physics, not error)
-    np.testing.assert_allclose(r.p_start[0, :, :2], small_batch.footholds[0], atol=0.003)
+    np.testing.assert_allclose(r.p_start[0, :, :2], r.target[0, :, :2], atol=0.003)
 
 
 def test_f_is_minus_the_trunk_displacement(small_batch, c_result):
@@ -67,7 +76,10 @@ def test_f_is_minus_the_trunk_displacement(small_batch, c_result):
 def test_flat_ground_hardly_slips(c_result):
     flat = c_result.slippage[0]  # the 0 cm hill is flat
     assert np.all(c_result.status[0] == trials.STATUS["ok"])
-    assert np.all(flat < FLAT_SLIPPAGE_MAX)
+    assert np.all(flat < FLAT_SLIPPAGE_MAX) and np.median(flat) <= FLAT_SLIPPAGE_MEDIAN_MAX
+    # the foot centres moved more than that: the feet rolled as the legs turned
+    centre = np.linalg.norm(c_result.p_end[0] - c_result.p_start[0], axis=-1)
+    assert np.median(centre) > 3 * np.median(c_result.sliding[0])
     assert np.all(c_result.features[0, :, :2] == 0)  # K1 = K2 = 0
     np.testing.assert_allclose(c_result.features[0, :, 2], np.pi / 2, atol=1e-5)
 
@@ -148,8 +160,8 @@ def test_creep_is_small_against_the_spread_of_slippage():
     moving = trials.run_trials(batch, config)
     still = trials.run_trials(batch, dataclasses.replace(config, step_length=0.0))
     ok = (moving.status == 0) & (still.status == 0)
-    slip_mm = np.linalg.norm(moving.p_end - moving.p_start, axis=-1)[ok] * 1e3
-    creep_mm = np.linalg.norm(still.p_end - still.p_start, axis=-1)[ok] * 1e3
+    slip_mm = moving.sliding[ok] * 1e3
+    creep_mm = still.sliding[ok] * 1e3
     p10, p90 = np.percentile(slip_mm, [10, 90])
     assert p90 - p10 >= 5 * np.median(creep_mm)
     cls = classify(variants, moving)
@@ -258,11 +270,22 @@ def test_trial_config_nests_its_physics():
     assert model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_LIMIT  # stance physics: no joint limits
 
 
-def test_contact_height_of_a_sphere_on_a_plane():
+def test_resting_height_of_a_sphere_on_a_plane():
     """A sphere resting on a plane of slope m has its centre r·sqrt(1 + m²) above the plane."""
     slope = 0.5
     x = trials.WORLD_ORIGIN[0] + np.arange(trials.WORLD_SHAPE[1]) * trials.WORLD_CELL
     heights = np.broadcast_to(slope * x, trials.WORLD_SHAPE)[None].astype(np.float32)
     xy = np.array([[[0.0, 0.0], [0.1, 0.05]]])
     expected = slope * xy[..., 0] + robot.FOOT_RADIUS * np.sqrt(1 + slope**2)
-    np.testing.assert_allclose(trials.contact_height(heights, xy), expected, atol=1e-4)
+    np.testing.assert_allclose(trials.resting_heights(heights, xy), expected, atol=1e-6)
+
+
+def test_off_cell_marks_the_feet_resting_above_their_target():
+    """The status off_cell belongs exactly to the feet whose centre rests, when their loaded
+    phase starts, higher than ``rest_tolerance`` above the height where the sphere touches their
+    cell (held up by other ground); feet on flat ground rest on theirs."""
+    b = trials.primitive_batch([("hill", 0.0, 0), ("peak", 0.04, 0)], np.zeros((2, 6, 2)), [[1.0, 0.0]] * 2)
+    r = trials.run_trials(b, trials.TrialConfig(backend="c", rest_tolerance=1e-5))
+    above = r.p_start[..., 2] - r.target[..., 2]
+    np.testing.assert_array_equal(r.status == trials.STATUS["off_cell"], above > 1e-5)
+    assert np.all(r.status[0] == trials.STATUS["ok"])

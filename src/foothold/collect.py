@@ -133,6 +133,8 @@ def plan_sweep(config: SweepConfig) -> SweepPlan:
     variant, direction, offset = [], [], []
     for v in chosen:
         feet = latin_square_offsets(rng, per_variant * N_FEET, config.offset_extent)
+        # a foot is sent to a cell: its offset is rounded to the grid (primitive centres are cell centres)
+        feet = np.round(feet / trials.WORLD_CELL) * trials.WORLD_CELL
         offset.append(feet.reshape(per_variant, N_FEET, 2))
         variant.append(np.full(per_variant, v))
         direction.append(np.repeat(unit_dirs, config.repeats, axis=0))
@@ -176,8 +178,14 @@ def shard_arrays(plan: SweepPlan, rows: np.ndarray, valid: np.ndarray, batch: tr
         "p_start": np.asarray(result.p_start, dtype=np.float32),
         "p_end": np.asarray(result.p_end, dtype=np.float32),
         "f": np.asarray(result.f, dtype=np.float32),
+        "sliding": np.asarray(result.sliding, dtype=np.float32),
+        "sliding_path": np.asarray(result.sliding_path, dtype=np.float32),
         "slippage": np.asarray(result.slippage, dtype=np.float32),
+        "target": np.asarray(result.target, dtype=np.float32),
+        "rest_offset": np.asarray(result.rest_offset, dtype=np.float32),
+        "cell_height": np.asarray(result.cell_height, dtype=np.float32),
         "features": np.asarray(result.features, dtype=np.float32),
+        "terrain_features": np.asarray(result.terrain_features, dtype=np.float32),
         "status": np.asarray(result.status, dtype=np.int8),
     }
     bad = dataset.nonfinite_samples(arrays)
@@ -344,13 +352,15 @@ def collect_primitives(
 
 
 def write_figures(out: str | os.PathLike) -> list[Path]:
-    """Sweep pictures into the run folder (paper Fig. 6 point cloud; slippage by primitive)."""
-    from foothold import plots
+    """Sweep pictures into the run folder (paper Fig. 6 point cloud; slippage by primitive) and
+    ``labels.json``, what its labels say (``foothold.labels.label_report``)."""
+    from foothold import labels, plots
 
     out = Path(out)
     samples = dataset.load_samples(out)
     names = dataset.read_manifest(out)["primitives"]
-    paths = [out / "slippage_k1_k2.png", out / "slippage_by_primitive.png"]
+    paths = [out / "slippage_k1_k2.png", out / "slippage_by_primitive.png", out / "labels.json"]
     plots.slippage_cloud(samples, paths[0])
     plots.slippage_by_primitive(samples, paths[1], kind_names=names)
+    runs.atomic_write_json(paths[2], labels.label_report(samples))
     return paths

@@ -35,7 +35,7 @@ from foothold import runs
 # compared byte for byte with an uninterrupted one.
 
 MANIFEST_NAME = "manifest.json"
-DATASET_FORMAT = "foothold.dataset/1"
+DATASET_FORMAT = "foothold.dataset/2"  # /2: slippage is sliding at the contact, features on the foot surface
 N_FEET = 6
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # earliest zip timestamp, explicit: shards carry no wall-clock time
 
@@ -63,9 +63,15 @@ TRIAL_FIELDS: dict[str, FieldSpec] = {
     "p_start": FieldSpec("float32", (N_FEET, 3), "m", "foot position at the start of its loaded phase"),
     "p_end": FieldSpec("float32", (N_FEET, 3), "m", "foot position at the end of its loaded phase"),
     "f": FieldSpec("float32", (N_FEET, 3), "m", "desired foot movement f_i during the stance phase"),
-    "slippage": FieldSpec("float32", (N_FEET,), "1", "|p_end - p_start| / |f_i| (paper §4)"),
-    "features": FieldSpec("float32", (N_FEET, 4), "m,m,rad,m", "K1, K2, K3, K4 of the foothold cell"),
-    "status": FieldSpec("int8", (N_FEET,), "1", "foothold.trials.STATUS: 0 ok, 1 nonfinite, 2 fell, 3 unreachable"),
+    "sliding": FieldSpec("float32", (N_FEET,), "m", "sliding at the contact over the loaded phase (foothold.contact)"),
+    "sliding_path": FieldSpec("float32", (N_FEET,), "m", "path length of that sliding"),
+    "slippage": FieldSpec("float32", (N_FEET,), "1", "sliding / |f_i| (paper §4, SPEC §4)"),
+    "target": FieldSpec("float32", (N_FEET, 3), "m", "where the foot was sent: cell centre, sphere centre resting there"),
+    "rest_offset": FieldSpec("float32", (N_FEET,), "m", "|p_start - target|: how far from its target the foot rests"),
+    "cell_height": FieldSpec("float32", (N_FEET,), "m", "terrain height of the foothold cell"),
+    "features": FieldSpec("float32", (N_FEET, 4), "m,m,rad,m", "K1, K2, K3 of the foothold cell on the foot surface, K4"),
+    "terrain_features": FieldSpec("float32", (N_FEET, 3), "m,m,rad", "K1, K2, K3 of the foothold cell on the terrain itself"),
+    "status": FieldSpec("int8", (N_FEET,), "1", "foothold.trials.STATUS: 0 ok, 1 nonfinite, 2 fell, 3 unreachable, 4 off_cell"),
 }
 
 # One row per foot sample in load_samples' output.
@@ -74,7 +80,15 @@ SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
     "k2": ("m", "K2 (2): sum of absolute height differences to the 8 neighbours"),
     "k3": ("rad", "K3 (3)-(4): angle between f and the surface normal ahead"),
     "k4": ("m", "K4 (5): horizontal distance from the nominal foothold"),
-    "slippage": ("1", "|p_end - p_start| / |f_i|"),
+    "slippage": ("1", "sliding / |f_i|"),
+    "sliding": ("m", "sliding at the contact over the loaded phase"),
+    "sliding_path": ("m", "path length of that sliding"),
+    "rest_offset": ("m", "distance of the resting foot centre from its target"),
+    "cell_height": ("m", "terrain height of the foothold cell"),
+    "target": ("m", "(N, 3) where the foot was sent"),
+    "terrain_k1": ("m", "K1 of the cell on the terrain itself (k1 is on the foot surface)"),
+    "terrain_k2": ("m", "K2 on the terrain itself"),
+    "terrain_k3": ("rad", "K3 on the terrain itself"),
     "status": ("1", "foothold.trials.STATUS code, 0 = ok"),
     "kind": ("1", "index into foothold.terrain.PRIMITIVES"),
     "height": ("m", "primitive height"),
@@ -90,8 +104,8 @@ SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
 }
 
 # Per-foot trial status codes (foothold.trials sets them; every reader filters on STATUS["ok"]).
-STATUS = {"ok": 0, "nonfinite": 1, "fell": 2, "unreachable": 3}
-_FLOAT_RESULT_FIELDS = ("p_start", "p_end", "f", "slippage", "features")
+STATUS = {"ok": 0, "nonfinite": 1, "fell": 2, "unreachable": 3, "off_cell": 4}
+_FLOAT_RESULT_FIELDS = ("p_start", "p_end", "f", "sliding", "sliding_path", "slippage", "rest_offset", "features")
 
 
 class ShardRecord(NamedTuple):
@@ -246,12 +260,21 @@ def trials_to_samples(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]
         return value.reshape(n_valid * N_FEET, *value.shape[2:])
 
     features = per_foot("features")
+    terrain_features = per_foot("terrain_features")
     return {
         "k1": features[:, 0].copy(),
         "k2": features[:, 1].copy(),
         "k3": features[:, 2].copy(),
         "k4": features[:, 3].copy(),
         "slippage": per_foot("slippage"),
+        "sliding": per_foot("sliding"),
+        "sliding_path": per_foot("sliding_path"),
+        "rest_offset": per_foot("rest_offset"),
+        "cell_height": per_foot("cell_height"),
+        "target": per_foot("target"),
+        "terrain_k1": terrain_features[:, 0].copy(),
+        "terrain_k2": terrain_features[:, 1].copy(),
+        "terrain_k3": terrain_features[:, 2].copy(),
         "status": per_foot("status"),
         "kind": per_trial("kind"),
         "height": per_trial("height"),

@@ -147,6 +147,23 @@ def _cell_features(z: jax.Array, cell: jax.Array, rc: jax.Array, f: jax.Array) -
     return jnp.stack(jax.vmap(_cell_k123, in_axes=(0, 0, None, 0))(zp[r, c], ring, cell, f), axis=-1)
 
 
+@jax.jit
+def _ring_features(block: jax.Array, cell: jax.Array, f: jax.Array) -> jax.Array:
+    flat_block = block.reshape((-1, 9))
+    flat_f = jnp.broadcast_to(f, block.shape[:-1] + (3,)).reshape((-1, 3))
+    ring = tuple(flat_block[:, 1 + k] for k in range(8))
+    k123 = jax.vmap(_cell_k123, in_axes=(0, 0, None, 0))(flat_block[:, 0], ring, cell, flat_f)
+    return jnp.stack(k123, axis=-1).reshape(block.shape[:-1] + (3,))
+
+
+def ring_features(block, cell: float, f) -> jax.Array:
+    """K1..K3 (..., 3) of cells given as ``block (..., 9)``: each cell's height followed by its
+    8 neighbours' in RING_OFFSETS order (m), with movement vectors ``f (..., 3)``. The per-cell
+    formula of :func:`feature_maps`, for cells gathered from any surface."""
+    return _ring_features(jnp.asarray(block, jnp.float32), jnp.asarray(cell, jnp.float32),
+                          jnp.asarray(f, jnp.float32))
+
+
 def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 

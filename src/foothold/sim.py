@@ -34,7 +34,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from foothold import robot
+from foothold import contact, robot
 from foothold.terrain import Terrain, TerrainError, to_hfield
 
 MJCF_PATH = Path(__file__).resolve().parents[2] / "mjcf" / "ragno.xml"
@@ -98,6 +98,8 @@ class Recording(NamedTuple):
     feet: np.ndarray  # (B, M, 6, 3) foot centres, world frame, m
     trunk_pos: np.ndarray  # (B, M, 3) world frame, m
     trunk_quat: np.ndarray  # (B, M, 4) w, x, y, z
+    slide: np.ndarray  # (B, M, 6, 3) each foot's sliding at its contacts since step 0, world, m
+    slide_path: np.ndarray  # (B, M, 6) path length of that sliding since step 0, m
     min_trunk_z: np.ndarray  # (B,) lowest trunk centre height over the run, world z, m
     min_upright: np.ndarray  # (B,) lowest z component of the trunk's z axis (cos of tilt)
     finite: np.ndarray  # (B,) bool: state stayed finite the whole run
@@ -189,12 +191,6 @@ def foot_site_ids(model: mujoco.MjModel) -> np.ndarray:
     return np.array([model.site(f"foot_{leg}").id for leg in robot.LEGS])
 
 
-def foot_sensor_slices(model: mujoco.MjModel) -> np.ndarray:
-    """Indices into ``sensordata`` of the six framepos foot sensors, (6, 3)."""
-    return np.array([model.sensor_adr[model.sensor(f"foot_{leg}").id] + np.arange(3)
-                     for leg in robot.LEGS])
-
-
 def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0: np.ndarray,
              ctrl: np.ndarray, marks: tuple[int, ...], config: SimConfig,
              backend: str = "auto") -> Recording:
@@ -235,7 +231,7 @@ def check_model_config(model: mujoco.MjModel, config: SimConfig) -> None:
 
 # --- MuJoCo C --------------------------------------------------------------------------------
 
-def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 256) -> Recording:
+def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 128) -> Recording:
     from mujoco import rollout
 
     n_world, n_steps, _ = ctrl.shape
@@ -243,7 +239,7 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 256) -> R
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     spec_full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
     nq = model.nq
-    feet_idx = foot_sensor_slices(model)
+    layout = contact.c_sensor_layout(model)
     marks_arr = np.asarray(marks)
     parts = []
     for start in _chunks(n_world, chunk, "MuJoCo C rollout"):
@@ -265,8 +261,12 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 256) -> R
         finite = np.all(np.isfinite(state), axis=(1, 2))
         trunk_z = qpos[:, :, 2]
         upright = _upright(qpos[:, :, 3:7])
+        slide, slide_path = _cumulative_slide(
+            contact.c_slip_velocity(sensordata, layout, model.opt.timestep), model.opt.timestep)
         parts.append(Recording(
-            feet=sensordata[:, marks_arr][:, :, feet_idx],
+            feet=sensordata[:, marks_arr][:, :, layout["pos"]],
+            slide=slide[:, marks_arr],
+            slide_path=slide_path[:, marks_arr],
             trunk_pos=qpos[:, marks_arr, 0:3],
             trunk_quat=qpos[:, marks_arr, 3:7],
             min_trunk_z=np.where(finite, trunk_z.min(axis=1), np.nan),
@@ -274,6 +274,14 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 256) -> R
             finite=finite,
         ))
     return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+
+
+def _cumulative_slide(slip_velocity: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sliding (..., T, 6, 3) and its path length (..., T, 6) from step 0 through each step, m,
+    from sliding velocities (..., T, 6, 3) m/s (rectangle rule: step k's velocity over its dt)."""
+    slide = np.cumsum(slip_velocity * dt, axis=-3)
+    path = np.cumsum(np.linalg.norm(slip_velocity, axis=-1) * dt, axis=-2)
+    return slide, path
 
 
 def _chunks(n_world: int, chunk: int, desc: str):
@@ -337,30 +345,45 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     mx = mjx.put_model(hot, impl=impl)
     in_axes = jax.tree_util.tree_map(lambda _: None, mx).replace(hfield_data=0)
     sites = jnp.asarray(foot_site_ids(model))
+    tibias = jnp.asarray(model.site_bodyid[foot_site_ids(model)])
+    slots = jnp.asarray(contact.mjx_contact_slots(model, mx, impl))
+    dt = float(model.opt.timestep)
+    hold = contact.hold_steps(dt)
     marks_arr = jnp.asarray(marks)
     n_marks = len(marks)
 
     def one_world(m, qpos0, qvel0, ctrl):
         d = mjx.make_data(m, impl=impl).replace(qpos=qpos0, qvel=qvel0)
-        rec0 = (jnp.zeros((n_marks, 6, 3)), jnp.zeros((n_marks, 7)))
-        carry0 = (d, rec0, jnp.float32(jnp.inf), jnp.float32(1.0), jnp.bool_(True))
+        # per mark: foot centres, foot sliding and its path length since step 0, trunk pose
+        rec0 = (jnp.zeros((n_marks, 6, 3)), jnp.zeros((n_marks, 6, 3)), jnp.zeros((n_marks, 6)),
+                jnp.zeros((n_marks, 7)))
+        slide0 = (jnp.zeros((6, 3)), jnp.zeros(6), contact.initial_hold(6))
+        carry0 = (d, slide0, rec0, jnp.float32(jnp.inf), jnp.float32(1.0), jnp.bool_(True))
 
         def step(carry, xs):
-            d, (feet_rec, pose_rec), min_z, min_up, finite = carry
+            d, (slide, path, held), (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite = carry
             k, u = xs
             d = mjx.step(m, d.replace(ctrl=u))
+            vel, omega, found, normal = contact.mjx_foot_contacts(m, d, slots, tibias, sites)
+            held, touching, normal = contact.hold_contacts(held, found, normal, hold)
+            v_slip = contact.slip_velocity(contact.FootContacts(vel, omega, normal, touching))
+            slide = slide + v_slip * dt
+            path = path + jnp.linalg.norm(v_slip, axis=-1) * dt
             hit = (marks_arr == k)[:, None]
             feet_rec = jnp.where(hit[:, :, None], d.site_xpos[sites][None], feet_rec)
+            slide_rec = jnp.where(hit[:, :, None], slide[None], slide_rec)
+            path_rec = jnp.where(hit, path[None], path_rec)
             pose_rec = jnp.where(hit, d.qpos[:7][None], pose_rec)
             finite = finite & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
             min_z = jnp.minimum(min_z, d.qpos[2])
             min_up = jnp.minimum(min_up, _upright(d.qpos[3:7]))
-            return (d, (feet_rec, pose_rec), min_z, min_up, finite), None
+            return (d, (slide, path, held), (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite), None
 
-        (d, (feet_rec, pose_rec), min_z, min_up, finite), _ = jax.lax.scan(
+        (d, _, (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite), _ = jax.lax.scan(
             step, carry0, (jnp.arange(n_steps), ctrl))
         nan = jnp.float32(jnp.nan)
-        return Recording(feet=feet_rec, trunk_pos=pose_rec[:, :3], trunk_quat=pose_rec[:, 3:7],
+        return Recording(feet=feet_rec, slide=slide_rec, slide_path=path_rec,
+                         trunk_pos=pose_rec[:, :3], trunk_quat=pose_rec[:, 3:7],
                          min_trunk_z=jnp.where(finite, min_z, nan),
                          min_upright=jnp.where(finite, min_up, nan), finite=finite)
 

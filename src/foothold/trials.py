@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foothold import robot, sim
+from foothold import features, foot_surface, robot, sim
 from foothold.dataset import STATUS
 from foothold.terrain import cell_of as terrain_cell_of
 
@@ -85,6 +85,13 @@ class TrialConfig:
     reload_s: float = 0.1
     fell_drop: float = 0.03  # m, trunk this much below ``height`` over its loaded feet: fell
     fell_tilt_deg: float = 30.0
+    # m: a foot whose centre rests more than this above the height at which the sphere rests
+    # on its cell, when its loaded phase starts, is held up by other ground (a wall, an edge):
+    # status off_cell, its slippage is not the cell's (docs/design/physics.md §4). The height,
+    # not the 3-D offset: a 2 mm placement error on flat ground or a slope leaves the foot on
+    # the same support, and a foot below its target has slid down, which is the cell's
+    # slippage (the 3-D offset is recorded as rest_offset)
+    rest_tolerance: float = 0.002
     backend: str = "auto"
 
     def __post_init__(self):
@@ -97,6 +104,8 @@ class TrialConfig:
             raise TrialError(f"step_length must be in [0, 0.1] m, got {self.step_length}")
         if not (0 < self.lift <= 0.05):
             raise TrialError(f"lift must be in (0, 0.05] m, got {self.lift}")
+        if not (0 < self.rest_tolerance <= 0.05):
+            raise TrialError(f"rest_tolerance must be in (0, 0.05] m, got {self.rest_tolerance}")
         if self.backend not in sim.BACKENDS:
             raise TrialError(f"backend must be one of {sim.BACKENDS}, got {self.backend!r}")
 
@@ -139,8 +148,14 @@ class TrialResult(NamedTuple):
     p_start: np.ndarray  # (B, 6, 3) foot centre at the start of its loaded phase, world, m
     p_end: np.ndarray  # (B, 6, 3) ... at its end
     f: np.ndarray  # (B, 6, 3) desired foot movement (minus commanded trunk displacement), m
-    slippage: np.ndarray  # (B, 6) |p_end - p_start| / |f| (NaN when |f| = 0)
-    features: np.ndarray  # (B, 6, 4) K1, K2, K3 of the foothold cell (for f's direction), K4 (m)
+    sliding: np.ndarray  # (B, 6) m, sliding at the contact over the loaded phase (foothold.contact)
+    sliding_path: np.ndarray  # (B, 6) m, path length of that sliding
+    slippage: np.ndarray  # (B, 6) sliding / |f| (NaN when |f| = 0)
+    target: np.ndarray  # (B, 6, 3) where the foot was sent: cell centre, centre height resting, m
+    rest_offset: np.ndarray  # (B, 6) m, |p_start - target|
+    cell_height: np.ndarray  # (B, 6) m, the terrain's own height at the foothold cell
+    features: np.ndarray  # (B, 6, 4) K1, K2, K3 of the foothold cell on the foot surface, K4 (m)
+    terrain_features: np.ndarray  # (B, 6, 3) K1, K2, K3 of the cell on the terrain itself
     status: np.ndarray  # (B, 6) int8, see STATUS
     steps_simulated: int  # world-steps: B * T
 
@@ -153,6 +168,12 @@ def nominal_world_footholds() -> np.ndarray:
 def world_xy_to_rc(xy: np.ndarray) -> np.ndarray:
     """Nearest (row, col) cells of world points xy (..., 2) on the trial world grid."""
     return terrain_cell_of(xy, WORLD_ORIGIN, WORLD_CELL)
+
+
+def world_rc_to_xy(rc: np.ndarray) -> np.ndarray:
+    """World xy (..., 2) of the centres of cells (row, col) of the trial world grid."""
+    rc = np.asarray(rc, np.float64)
+    return np.asarray(WORLD_ORIGIN) + rc[..., ::-1] * WORLD_CELL
 
 
 def primitive_batch(variants: Sequence[tuple[str, float, float]], offsets, directions) -> TrialBatch:
@@ -176,6 +197,8 @@ def primitive_batch(variants: Sequence[tuple[str, float, float]], offsets, direc
 
 
 def validate_batch(batch: TrialBatch) -> TrialBatch:
+    """Checks a batch; every foothold becomes the centre of its nearest cell (a foot is sent to
+    a cell, whose features label the sample)."""
     heights = np.asarray(batch.heights, np.float32)
     if heights.ndim != 3 or heights.shape[1:] != WORLD_SHAPE:
         raise TrialError(f"heights must be (B, {WORLD_SHAPE[0]}, {WORLD_SHAPE[1]}), got {heights.shape}")
@@ -195,27 +218,20 @@ def validate_batch(batch: TrialBatch) -> TrialBatch:
     if np.any(footholds < lo) or np.any(footholds > hi):
         raise TrialError(f"footholds must lie within x, y in [{lo[0]:.3f}, {hi[0]:.3f}] m")
     sim.check_world_heights(heights)  # TerrainError for heights off the fixed hfield range
+    footholds = world_rc_to_xy(world_xy_to_rc(footholds))
     return TrialBatch(heights, footholds, direction / norm[:, None])
 
 
-def contact_height(heights: np.ndarray, xy: np.ndarray, radius: float = robot.FOOT_RADIUS) -> np.ndarray:
-    """Height (m) of the centre of a sphere foot resting on the terrain above ``xy (B, k, 2)``:
-    max over a 1 mm disc of bilinear surface height + sqrt(r² - d²)."""
-    ticks = np.linspace(-radius, radius, 17)
-    dx, dy = np.meshgrid(ticks, ticks)
-    inside = dx**2 + dy**2 <= radius**2
-    dx, dy = dx[inside], dy[inside]
-    lift = np.sqrt(np.maximum(radius**2 - dx**2 - dy**2, 0.0))
-    px = xy[..., 0, None] + dx  # (B, k, S)
-    py = xy[..., 1, None] + dy
-    fc = np.clip((px - WORLD_ORIGIN[0]) / WORLD_CELL, 0, WORLD_SHAPE[1] - 1.000001)
-    fr = np.clip((py - WORLD_ORIGIN[1]) / WORLD_CELL, 0, WORLD_SHAPE[0] - 1.000001)
-    c0, r0 = np.floor(fc).astype(int), np.floor(fr).astype(int)
-    tc, tr = fc - c0, fr - r0
-    b = np.arange(heights.shape[0])[:, None, None]
-    z = ((1 - tr) * (1 - tc) * heights[b, r0, c0] + (1 - tr) * tc * heights[b, r0, c0 + 1]
-         + tr * (1 - tc) * heights[b, r0 + 1, c0] + tr * tc * heights[b, r0 + 1, c0 + 1])
-    return np.max(z + lift, axis=-1)
+def _resting_centres(heights, rc):
+    return jax.vmap(foot_surface.centre_heights_at, in_axes=(0, None, 0))(heights, WORLD_CELL, rc)
+
+
+def resting_heights(heights: np.ndarray, footholds: np.ndarray) -> np.ndarray:
+    """(B, k) height (m) of the centre of a sphere foot resting on the terrain above the centres
+    of the foothold cells ``footholds (B, k, 2)`` (``foothold.foot_surface``, exact for
+    MuJoCo's height-field surface)."""
+    rc = world_xy_to_rc(footholds)
+    return np.asarray(_resting_centres(np.asarray(heights, np.float32), rc.astype(np.int32)), np.float64)
 
 
 class TrialPlan(NamedTuple):
@@ -269,7 +285,7 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])
     lift = np.where(in_a[None, :], lift_a[:, None], lift_b[:, None]) * config.lift  # (T, 6)
 
-    foot_z = contact_height(batch.heights, batch.footholds)  # (B, 6) foot centre resting
+    foot_z = resting_heights(batch.heights, batch.footholds)  # (B, 6) foot centre resting
     ground_z = foot_z - robot.FOOT_RADIUS
     trunk_z = ground_z.mean(axis=1) + config.height
     d = batch.direction  # (B, 2)
@@ -289,18 +305,25 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=marks, f=f)
 
 
-def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndarray) -> np.ndarray:
-    """(B, 6, 4): K1..K3 of each foothold cell for its movement direction, and K4 = horizontal
-    distance (m) of the foothold from its nominal foothold (the primitive/local-map centre)."""
-    from foothold.features import cell_features
+_BLOCK = np.array([(0, 0)] + list(features.RING_OFFSETS), np.int32)  # a cell and its 8 neighbours
 
-    rc = world_xy_to_rc(footholds)
-    # vmapped over worlds (cell_features checks its inputs only outside tracing; rc lies on the
-    # grid by validate_batch and f_dir is a unit vector)
-    k123 = np.asarray(jax.vmap(cell_features, in_axes=(0, None, 0, 0))(
-        np.asarray(heights, np.float32), WORLD_CELL, rc.astype(np.int32), np.asarray(f_dir, np.float32)))
+
+def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """K1..K4 of each foothold cell on the foot surface, (B, 6, 4): K1..K3 for its movement
+    direction on ``foothold.foot_surface`` (what the sphere touches), K4 = horizontal distance
+    (m) of the foothold from its nominal foothold (the primitive/local-map centre); and K1..K3 of
+    the same cells on the terrain itself, (B, 6, 3)."""
+    z = np.asarray(heights, np.float32)
+    rc = world_xy_to_rc(footholds).astype(np.int32)  # (B, 6, 2)
+    block = np.clip(rc[:, :, None, :] + _BLOCK, 0, np.array(WORLD_SHAPE) - 1)  # (B, 6, 9, 2)
+    surface = np.asarray(_resting_centres(z, block)) - robot.FOOT_RADIUS
+    terrain = z[np.arange(z.shape[0])[:, None, None], block[..., 0], block[..., 1]]
+    f = np.asarray(f_dir, np.float32)
     k4 = np.linalg.norm(footholds - nominal_world_footholds()[None], axis=-1)
-    return np.concatenate([k123, k4[..., None]], axis=-1).astype(np.float32)
+    on_surface = np.asarray(features.ring_features(surface, WORLD_CELL, f))
+    on_terrain = np.asarray(features.ring_features(terrain, WORLD_CELL, f))
+    return (np.concatenate([on_surface, k4[..., None]], axis=-1).astype(np.float32),
+            on_terrain.astype(np.float32))
 
 
 def world_model(config: TrialConfig):
@@ -330,12 +353,22 @@ def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
     plan = plan_trials(batch, config)
     rec = rollout(model, sim.hfield_batch(batch.heights), plan, config, qvel0)
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])[None, :, None]
-    p_start = np.where(in_a, rec.feet[:, 2], rec.feet[:, 0]).astype(np.float64)
-    p_end = np.where(in_a, rec.feet[:, 3], rec.feet[:, 1]).astype(np.float64)
+
+    def loaded_phase(marked):  # (B, M, 6, ...) at the marks -> (start, end) of each foot's phase
+        a = in_a.reshape((1, 6) + (1,) * (marked.ndim - 3))
+        return (np.where(a, marked[:, 2], marked[:, 0]).astype(np.float64),
+                np.where(a, marked[:, 3], marked[:, 1]).astype(np.float64))
+
+    p_start, p_end = loaded_phase(rec.feet)
+    slide_start, slide_end = loaded_phase(rec.slide)
+    path_start, path_end = loaded_phase(rec.slide_path[..., None])
+    sliding = np.linalg.norm(slide_end - slide_start, axis=-1)
+    sliding_path = (path_end - path_start)[..., 0]
     f_norm = np.linalg.norm(plan.f, axis=-1)
-    disp = np.linalg.norm(p_end - p_start, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        slippage = np.where(f_norm > 0, disp / f_norm, np.nan)
+        slippage = np.where(f_norm > 0, sliding / f_norm, np.nan)
+    target = np.concatenate([batch.footholds, resting_heights(batch.heights, batch.footholds)[..., None]], axis=-1)
+    rest_offset = np.linalg.norm(p_start - target, axis=-1)
 
     finite = rec.finite & np.all(np.isfinite(rec.feet), axis=(1, 2, 3))
     # trunk height over its loaded feet at the end of each loaded phase: feet sliding down a
@@ -347,12 +380,17 @@ def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
     dropped = ~(over_feet >= config.height - config.fell_drop)
     tipped = rec.min_upright < np.cos(np.radians(config.fell_tilt_deg))
     status = np.full((n, 6), STATUS["ok"], np.int8)
+    status[~(p_start[..., 2] - target[..., 2] <= config.rest_tolerance)] = STATUS["off_cell"]
     status[~plan.reachable] = STATUS["unreachable"]
     status[(dropped | tipped) & finite] = STATUS["fell"]
     status[~finite] = STATUS["nonfinite"]
 
     unit = np.concatenate([batch.direction, np.zeros((n, 1))], axis=1)
     f_dir = np.where(in_a, unit[:, None, :], -unit[:, None, :])  # f's direction even when s = 0
-    features = foothold_features(batch.heights, batch.footholds, f_dir)
-    return TrialResult(p_start=p_start, p_end=p_end, f=plan.f, slippage=slippage.astype(np.float32),
-                       features=features, status=status, steps_simulated=int(n * plan.ctrl.shape[1]))
+    k1234, terrain_k123 = foothold_features(batch.heights, batch.footholds, f_dir)
+    rc = world_xy_to_rc(batch.footholds)
+    cell_height = batch.heights[np.arange(n)[:, None], rc[..., 0], rc[..., 1]].astype(np.float64)
+    return TrialResult(p_start=p_start, p_end=p_end, f=plan.f, sliding=sliding, sliding_path=sliding_path,
+                       slippage=slippage.astype(np.float32), target=target, rest_offset=rest_offset,
+                       cell_height=cell_height, features=k1234, terrain_features=terrain_k123,
+                       status=status, steps_simulated=int(n * plan.ctrl.shape[1]))
