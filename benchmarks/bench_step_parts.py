@@ -71,7 +71,6 @@ def main(argv=None) -> int:
         overrides["mjx_collider"] = args.collider
     config = trials.TrialConfig(backend="mjx").with_overrides(**overrides)
     physics = config.sim
-    mjx_collision.install(physics.mjx_contacts, physics.mjx_collider)
     batch = trials.validate_batch(make_batch(args.batch))
     model = trials.world_model(config)
     plan = trials.plan_trials(batch, config)
@@ -102,10 +101,11 @@ def main(argv=None) -> int:
             mx.replace(hfield_data=h), q, u)
 
     parts = {}
-    for name, fn in (("step", step), ("kinematics_collision", collide), ("kinematics", kinematics)):
-        compile_s, per_call = timed(fn, (hfield, qpos, ctrl), args.repeats)
-        parts[name] = {"compile_s": compile_s, "per_call_s": per_call,
-                       "env_steps_per_s": args.batch / per_call}
+    with mjx_collision.use(physics.mjx_contacts, physics.mjx_collider):  # each function traces here
+        for name, fn in (("step", step), ("kinematics_collision", collide), ("kinematics", kinematics)):
+            compile_s, per_call = timed(fn, (hfield, qpos, ctrl), args.repeats)
+            parts[name] = {"compile_s": compile_s, "per_call_s": per_call,
+                           "env_steps_per_s": args.batch / per_call}
     # make_data inside each call is part of every row; the step row is the throughput ceiling of
     # one step from a fresh Data (no warm start), the collision share is its fraction
     report = {"benchmark": "step_parts", "device": device_name("mjx"), "batch": args.batch,

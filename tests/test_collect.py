@@ -180,7 +180,7 @@ def test_resume_refuses_shards_of_another_engine_revision(clean_tiny, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(clean_tiny, out)
     manifest = dataset.read_manifest(out)
-    assert manifest["engine"] == sim.ENGINES["c"]
+    assert manifest["engine"] == sim.engine("c")
     manifest["engine"] = "mujoco-c/old"
     (out / dataset.MANIFEST_NAME).write_text(json.dumps(manifest))
     before = shard_bytes(out)

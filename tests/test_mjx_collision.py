@@ -1,5 +1,8 @@
 """The corrected MJX sphere-height-field collider against MuJoCo C (foothold.mjx_collision)."""
 
+import contextlib
+import importlib.metadata
+
 import jax
 import mujoco
 import numpy as np
@@ -46,10 +49,11 @@ def _mjx_contacts(model, contacts: int | None = None):
 
     @jax.jit
     def contacts(m):
-        if contacts_per_foot is not None:
-            mjx_collision.install(contacts_per_foot)
-        d = smooth.kinematics(m, mjx.make_data(m))
-        return collision_driver.collision(m, d)._impl.contact
+        scope = (mjx_collision.use(contacts_per_foot) if contacts_per_foot is not None
+                 else contextlib.nullcontext())
+        with scope:
+            d = smooth.kinematics(m, mjx.make_data(m))
+            return collision_driver.collision(m, d)._impl.contact
 
     con = contacts(mx)
     dist, frame = np.asarray(con.dist), np.asarray(con.frame)[:, 0]
@@ -111,20 +115,64 @@ def test_two_contact_collider_keeps_the_deepest_contact(monkeypatch, sphere_x, w
     assert m_normal[m_dist.argmin()] @ c_normal[c_dist.argmin()] > 0.95
 
 
-def test_install_is_idempotent_and_guarded(monkeypatch):
-    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, collision_driver._COLLISION_FUNC[KEY])
-    mjx_collision.install()
-    mjx_collision.install()
-    assert mjx_collision.installed()
+def test_use_is_scoped_nests_and_is_guarded(monkeypatch):
+    """``use`` routes the pair to the chosen collider inside its block only and puts back the
+    entry it found (MJX's own, or an enclosing block's), also when the block raises."""
+    from mujoco.mjx._src import collision_convex
+
+    monkeypatch.setitem(collision_driver._COLLISION_FUNC, KEY, collision_convex.hfield_sphere)
+    with mjx_collision.use() as fn:
+        assert mjx_collision.active() and fn is mjx_collision.collider_function()
+        with mjx_collision.use(2, "surface"):
+            assert mjx_collision.active(2, "surface") and not mjx_collision.active()
+        assert mjx_collision.active()
+    assert collision_driver._COLLISION_FUNC[KEY] is collision_convex.hfield_sphere
+    with pytest.raises(KeyError), mjx_collision.use(2, "surface"):
+        raise KeyError("inside the block")
+    assert collision_driver._COLLISION_FUNC[KEY] is collision_convex.hfield_sphere
     with pytest.raises(ValueError, match="contacts per foot"):
-        mjx_collision.install(3)
+        mjx_collision.use(3).__enter__()
     with pytest.raises(ValueError, match="collider must be"):
-        mjx_collision.install(4, "mesh")
-    mjx_collision.install(2, "surface")
-    assert mjx_collision.installed(2, "surface") and not mjx_collision.installed()
+        mjx_collision.use(4, "mesh").__enter__()
+    assert collision_driver._COLLISION_FUNC[KEY] is collision_convex.hfield_sphere
+
+
+def test_a_changed_mjx_is_refused_naming_what_changed(monkeypatch):
+    """The collider checks the MJX release and the source of every private MJX function it
+    relies on; a mismatch is refused with the names of what changed, before the table is touched."""
+    mjx_collision.check_mjx()  # the installed MJX is the audited one
+    assert mjx_collision.fingerprint() == mjx_collision.AUDITED_FINGERPRINT
+    monkeypatch.setattr(mjx_collision, "_CHECKED", [])
     monkeypatch.setattr(mjx_collision, "AUDITED_MJX", "0.0.0")
-    with pytest.raises(RuntimeError, match="corrects mujoco-mjx 0.0.0"):
-        mjx_collision.install()
+    with pytest.raises(mjx_collision.MJXChangedError, match="corrects mujoco-mjx 0.0.0"):
+        mjx_collision.check_mjx()
+    monkeypatch.setattr(mjx_collision, "AUDITED_MJX", importlib.metadata.version("mujoco-mjx"))
+    stale = dict(mjx_collision.AUDITED_FINGERPRINT, **{"collision_convex._sphere_convex": "0" * 16})
+    monkeypatch.setattr(mjx_collision, "AUDITED_FINGERPRINT", stale)
+    before = collision_driver._COLLISION_FUNC[KEY]
+    with pytest.raises(mjx_collision.MJXChangedError, match=r"changed since the audit: collision_convex\._sphere_convex"):
+        with mjx_collision.use(2, "surface"):
+            pass
+    assert collision_driver._COLLISION_FUNC[KEY] is before
+
+
+def test_audited_mjx_is_the_pinned_release():
+    """AUDITED_MJX is the mujoco-mjx version pyproject.toml pins, so a pin bump meets the audit."""
+    import tomllib
+    from pathlib import Path
+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    pins = [d.split("==")[1] for d in project["dependencies"] if d.split("==")[0].strip() == "mujoco-mjx"]
+    assert pins == [mjx_collision.AUDITED_MJX]
+
+
+def test_engine_tag_carries_the_collider_version():
+    from foothold import sim
+
+    assert sim.engine("mjx").endswith(f"foothold.mjx_collision/{mjx_collision.COLLIDER_VERSION}")
+    assert sim.engine("c") == "mujoco-c"
+    with pytest.raises(sim.BackendError):
+        sim.engine("auto")
 
 
 def test_closest_point_on_triangle_against_dense_sampling():
@@ -207,3 +255,67 @@ def test_surface_collider_depth_is_the_signed_distance_to_the_surface(monkeypatc
         checked += 1
         under += signed < 0
     assert checked >= 12 and under >= 3
+
+
+# --- the collider's output is versioned ------------------------------------------------------
+
+GOLDEN_TOLERANCE = 1e-5  # m and unit-normal components: float32 round-off, far below any real change
+
+
+def _golden_contacts(collider: str, contacts: int) -> dict:
+    """Contacts of a sphere at 8 seeded positions over one seeded rough height field (steep
+    cells included): the deepest first, non-contacts dropped, per position."""
+    rng = np.random.default_rng(11)
+    size = (0.05, 0.05, 0.02)
+    model = _hfield_scene(rng.uniform(0, 1, (21, 21)), size, (0.0, 0.0, 0.0))
+    mx = mjx.put_model(model)
+    heights = model.hfield_data.reshape(21, 21) * size[2]
+    xy = rng.uniform(-0.03, 0.03, (8, 2))
+    cols = np.clip(np.round((xy[:, 0] + size[0]) / 0.005).astype(int), 0, 20)
+    rows = np.clip(np.round((xy[:, 1] + size[1]) / 0.005).astype(int), 0, 20)
+    z = heights[rows, cols] + rng.uniform(-0.002, 0.006, 8)
+    qpos = np.concatenate([xy, z[:, None], np.tile([1.0, 0, 0, 0], (8, 1))], axis=1).astype(np.float32)
+
+    @jax.jit
+    def run(q):
+        with mjx_collision.use(contacts, collider):
+            def one(q):
+                d = smooth.kinematics(mx, mjx.make_data(mx).replace(qpos=q))
+                con = collision_driver.collision(mx, d)._impl.contact
+                return con.dist, con.pos, con.frame[:, 0]
+            return jax.vmap(one)(q)
+
+    dist, pos, normal = (np.asarray(x, np.float64) for x in run(qpos))
+    out = []
+    for i in range(len(qpos)):
+        hit = np.flatnonzero(dist[i] < 0)
+        hit = hit[np.argsort(dist[i][hit], kind="stable")]
+        out.append({"dist": dist[i][hit].tolist(), "pos": pos[i][hit].tolist(), "normal": normal[i][hit].tolist()})
+    return out
+
+
+def test_collider_output_matches_the_record_of_its_version():
+    """The colliders' contacts on a fixed scene equal the record kept for COLLIDER_VERSION, so
+    a change of their output cannot keep the engine tag of data made before it: changing the
+    output means bumping COLLIDER_VERSION and recording the new output (FOOTHOLD_RECORD_COLLIDER=1
+    writes tests/data/mjx_collider_v<version>.json)."""
+    import json
+    import os
+    from pathlib import Path
+
+    path = Path(__file__).parent / "data" / f"mjx_collider_v{mjx_collision.COLLIDER_VERSION}.json"
+    found = {f"{name}{n}": _golden_contacts(name, n) for name in ("prisms", "surface") for n in (4, 2)}
+    if os.environ.get("FOOTHOLD_RECORD_COLLIDER") == "1":
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps(found, indent=1) + "\n")
+    assert path.exists(), f"no recorded output for COLLIDER_VERSION {mjx_collision.COLLIDER_VERSION}"
+    recorded = json.loads(path.read_text())
+    assert sorted(recorded) == sorted(found)
+    touching = 0
+    for key, cases in recorded.items():
+        for i, (want, got) in enumerate(zip(cases, found[key], strict=True)):
+            assert len(got["dist"]) == len(want["dist"]), (key, i)
+            for field in ("dist", "pos", "normal"):
+                np.testing.assert_allclose(got[field], want[field], atol=GOLDEN_TOLERANCE, err_msg=f"{key} {i} {field}")
+            touching += bool(want["dist"])
+    assert touching >= 12  # most positions touch the terrain, in every collider

@@ -234,7 +234,7 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
         "config_hash": runs.config_hash(config),
         "seed": config.seed,
         "backend": config.trial.backend,
-        "engine": sim.ENGINES[config.trial.backend],
+        "engine": sim.engine(config.trial.backend),
         "dt": config.trial.dt,
         "versions": meta["versions"],
         "device": meta["device"],
@@ -298,7 +298,7 @@ def collect_primitives(
         if old.get("config_hash") != manifest["config_hash"]:
             raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {manifest['config_hash']}")
         # manifests older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not
-        old_engine = old.get("engine", sim.ENGINES["c"] if old.get("backend") == "c" else "mjx-jax (stock collider)")
+        old_engine = old.get("engine", sim.engine("c") if old.get("backend") == "c" else "mjx-jax (stock collider)")
         if old_engine != manifest["engine"]:
             raise runs.RunError(f"{out}: its shards came from engine {old_engine!r}, this run uses "
                                 f"{manifest['engine']!r}; start a new sweep folder")

@@ -10,7 +10,8 @@ the sign then depends on where the prism lies: a sphere 3.8 mm into a steep face
 the normal flips into the wall as well (docs/design/physics.md §5). The foot is shot off or into
 the step; those were the MJX worlds that fell at a touchdown while MuJoCo C's did not.
 
-:func:`install` replaces MJX's (HFIELD, SPHERE) entry by :func:`hfield_sphere`, which is MJX's
+:func:`use` replaces MJX's (HFIELD, SPHERE) entry, for the duration of a ``with`` block, by
+:func:`hfield_sphere`, which is MJX's
 own function with one change: the centre is inside the prism exactly when it lies behind every
 face plane (the separating-axis test MJX already computes, without the radius). Everything else
 (sub-grid of prisms, manifold of four points, the top-normal rule for normals that face down) is
@@ -20,12 +21,17 @@ the robot's feet are the only geoms that touch the terrain.
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jp
 from mujoco.mjx._src import collision_convex, collision_driver, math
 from mujoco.mjx._src.types import GeomType
 
 AUDITED_MJX = "3.17.0"  # the mujoco-mjx release whose _sphere_convex this module corrects
+# Bump whenever a collider's output (contacts, depths, normals) changes for any input: the MJX-JAX
+# engine tag of a sweep (foothold.sim.engine) carries it, so data made before refuse to resume.
+COLLIDER_VERSION = 1
 
 
 def _sphere_prism(sphere, convex):
@@ -216,29 +222,123 @@ COLLIDERS = _TABLES["prisms"]
 hfield_sphere = COLLIDERS[4]
 
 
-def install(contacts: int = 4, collider: str = "prisms") -> None:
-    """Routes MJX's sphere-height-field pairs to the corrected collider with ``contacts`` points
-    per pair (idempotent): ``collider`` "prisms" is MJX's prism-by-prism test with the inside
-    fix, "surface" the sphere against the top triangles only (:func:`_sphere_surface`).
+# --- using the collider: a scoped table entry, guarded by a fingerprint of MJX --------------
 
-    MJX reads the table while tracing a step: call it inside the function being traced (or just
-    before tracing it); functions traced earlier keep the collider they were traced with.
-    Refuses an MJX release other than the audited one, whose private functions may differ.
-    """
+# The sphere-height-field entry of MJX's private collision table that the colliders above replace.
+KEY = (GeomType.HFIELD, GeomType.SPHERE)
+
+# MJX's private functions this module copies, calls or feeds (name -> sha256 of the source,
+# first 16 hex digits, as read from mujoco-mjx AUDITED_MJX). collision_driver.collision and
+# make_condim read the table and size each pair's contacts by the collider's ncon.
+AUDITED_FINGERPRINT = {
+    "collision_convex._sphere_convex": "f80e7a12224f88b8",
+    "collision_convex._hfield_collision": "b8c35847bd071a06",
+    "collision_convex._project_pt_onto_plane": "2d1f536f9e37a06c",
+    "collision_convex._manifold_points": "a862e6df89f11439",
+    "collision_convex.collider": "cd18cef6d842ca90",
+    "collision_convex.hfield_sphere": "32e4b584fe8393e0",
+    "collision_driver.collision": "7575d7a2465e5510",
+    "collision_driver.make_condim": "49eb13781963c425",
+    "math.closest_segment_point": "5698e49efdf8f49a",
+    "math.normalize_with_norm": "43e9fd4e92e46580",
+    "math.make_frame": "931c8cf50e9edb2b",
+}
+
+
+class MJXChangedError(RuntimeError):
+    """The installed mujoco-mjx is not the one this module was audited against: its release or
+    the source of a private function the colliders rely on differs."""
+
+
+def fingerprint() -> dict[str, str]:
+    """sha256 (16 hex digits) of the source of each function named in AUDITED_FINGERPRINT, as
+    found in the installed mujoco-mjx."""
+    import hashlib
+    import inspect
+
+    modules = {"collision_convex": collision_convex, "collision_driver": collision_driver, "math": math}
+    found = {}
+    for name in AUDITED_FINGERPRINT:
+        module, _, attr = name.partition(".")
+        fn = getattr(modules[module], attr, None)
+        if fn is None:
+            found[name] = "missing"
+            continue
+        # a function wrapped by collision_convex.collider: the wrapped one (no functools.wraps there)
+        fn = inspect.getclosurevars(fn).nonlocals.get("collision_fn", fn) if inspect.isfunction(fn) else fn
+        try:
+            source = inspect.getsource(fn)
+        except (OSError, TypeError):
+            found[name] = "no source"
+            continue
+        found[name] = hashlib.sha256(source.encode()).hexdigest()[:16]
+    return found
+
+
+_CHECKED: list[bool] = []  # one successful check per process
+
+
+def check_mjx() -> None:
+    """Raises :class:`MJXChangedError` unless the installed mujoco-mjx is AUDITED_MJX with the
+    audited source of every private function the colliders rely on (and MJX's own table entry
+    for sphere-height-field pairs), naming each one that changed."""
+    if _CHECKED:
+        return
+    from importlib.metadata import version
+
+    problems = []
+    release = version("mujoco-mjx")
+    if release != AUDITED_MJX:
+        problems.append(f"release {release} (audited: {AUDITED_MJX})")
+    if KEY not in collision_driver._COLLISION_FUNC:
+        problems.append("collision_driver._COLLISION_FUNC has no (HFIELD, SPHERE) entry")
+    found = fingerprint()
+    changed = sorted(name for name, digest in AUDITED_FINGERPRINT.items() if found[name] != digest)
+    if changed:
+        problems.append("changed since the audit: " + ", ".join(f"{n} ({found[n]})" for n in changed))
+    if problems:
+        raise MJXChangedError(
+            "foothold.mjx_collision corrects mujoco-mjx " + AUDITED_MJX + "; the installed one differs: "
+            + "; ".join(problems) + ". Check whether collision_convex._sphere_convex still assumes a "
+            "centred body and whether the functions named still do what this module expects, then "
+            "update AUDITED_MJX, AUDITED_FINGERPRINT (foothold.mjx_collision.fingerprint()) and, if "
+            "the colliders' output changes, COLLIDER_VERSION.")
+    _CHECKED.append(True)
+
+
+def collider_function(contacts: int = 4, collider: str = "prisms"):
+    """The MJX (HFIELD, SPHERE) collider with ``contacts`` points per pair: ``collider``
+    "prisms" is MJX's prism-by-prism test with the inside fix, "surface" the sphere against the
+    top triangles only (:func:`_sphere_surface`)."""
     if contacts not in COLLIDERS:
         raise ValueError(f"contacts per foot must be one of {sorted(COLLIDERS)}, got {contacts}")
     if collider not in _TABLES:
         raise ValueError(f"collider must be one of {sorted(_TABLES)}, got {collider!r}")
-    from importlib.metadata import version
-
-    found = version("mujoco-mjx")
-    if found != AUDITED_MJX:
-        raise RuntimeError(
-            f"foothold.mjx_collision corrects mujoco-mjx {AUDITED_MJX}; found {found}. "
-            "Check whether collision_convex._sphere_convex still assumes a centred body, "
-            "then update AUDITED_MJX.")
-    collision_driver._COLLISION_FUNC[(GeomType.HFIELD, GeomType.SPHERE)] = _TABLES[collider][contacts]
+    return _TABLES[collider][contacts]
 
 
-def installed(contacts: int = 4, collider: str = "prisms") -> bool:
-    return collision_driver._COLLISION_FUNC.get((GeomType.HFIELD, GeomType.SPHERE)) is _TABLES[collider][contacts]
+@contextlib.contextmanager
+def use(contacts: int = 4, collider: str = "prisms"):
+    """Routes MJX's sphere-height-field pairs to :func:`collider_function` ``(contacts,
+    collider)`` inside the ``with`` block and restores the entry that was there before (MJX's
+    own, or an enclosing block's) when it ends, also on an error. Checks MJX first
+    (:func:`check_mjx`).
+
+    MJX reads the table while tracing a step: trace inside the block (a jitted function that
+    enters it in its body does); functions traced earlier keep the collider they were traced
+    with, and a compiled function keeps it after the block.
+    """
+    fn = collider_function(contacts, collider)
+    check_mjx()
+    table = collision_driver._COLLISION_FUNC
+    previous = table[KEY]
+    table[KEY] = fn
+    try:
+        yield fn
+    finally:
+        table[KEY] = previous
+
+
+def active(contacts: int = 4, collider: str = "prisms") -> bool:
+    """Whether MJX routes sphere-height-field pairs to that collider right now."""
+    return collision_driver._COLLISION_FUNC.get(KEY) is collider_function(contacts, collider)

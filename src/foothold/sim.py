@@ -25,6 +25,7 @@ convention) and the trunk pose after it, identically in both engines.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import os
@@ -45,9 +46,19 @@ HFIELD_BASE = 0.02  # m, depth of the hfield box below Z_MIN
 # prism collider, already 64 with the "surface" one)
 MJX_CPU_CHUNK = {"prisms": 64, "surface": 32}
 BACKENDS = ("auto", "c", "mjx", "warp")
-# What produced the contacts, per resolved backend. Recorded in sweep manifests; a sweep refuses
-# to resume across a change (MJX-JAX results changed with foothold.mjx_collision).
-ENGINES = {"c": "mujoco-c", "mjx": "mjx-jax+foothold.mjx_collision/1", "warp": "mjx-warp"}
+
+
+def engine(backend: str) -> str:
+    """What produces the contacts of a resolved backend: recorded in sweep manifests, where a
+    sweep refuses to resume across a change. The MJX-JAX tag carries
+    ``foothold.mjx_collision.COLLIDER_VERSION``, which changes whenever that collider's output does."""
+    if backend == "mjx":
+        from foothold.mjx_collision import COLLIDER_VERSION
+
+        return f"mjx-jax+foothold.mjx_collision/{COLLIDER_VERSION}"
+    if backend not in ("c", "warp"):
+        raise BackendError(f"no engine for backend {backend!r}; resolve it first (resolve_backend)")
+    return {"c": "mujoco-c", "warp": "mjx-warp"}[backend]
 
 
 class BackendError(ValueError):
@@ -331,7 +342,7 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     from foothold import mjx_collision
 
     if impl == "jax":
-        mjx_collision.install(contacts, collider)  # checks the MJX release before any tracing
+        mjx_collision.check_mjx()  # before any tracing: refuses an MJX whose private functions changed
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
     mx = mjx.put_model(hot, impl=impl)
@@ -368,10 +379,10 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
     @jax.jit
     def run(hfield_data, qpos0, qvel0, ctrl):
-        if impl == "jax":  # MJX reads its collider table while tracing: set ours for this runner
-            mjx_collision.install(contacts, collider)
-        # one Model whose hfield_data carries the batch axis; every other leaf is shared
-        return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
+        # MJX reads its collider table while tracing: ours for this trace only, then MJX's again
+        scope = mjx_collision.use(contacts, collider) if impl == "jax" else contextlib.nullcontext()
+        with scope:  # one Model whose hfield_data carries the batch axis; every other leaf is shared
+            return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
     _RUNNERS[key] = (run, model)  # keep the model alive so its id stays unique
     return run
