@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foothold import basis, evolve
-from foothold.dataset import cell_means
+from foothold import basis, evolve, fitness
+from foothold.cells import cell_means
 from foothold.runs import atomic_write_json, device_description, git_revision, package_versions
 
 LOW, HIGH = np.array([-0.08, 0.0, 0.8]), np.array([0.08, 0.3, 3.0])
@@ -41,10 +41,10 @@ def full_grid_data(rng):
     r = planted(K) + 0.05 * rng.normal(size=len(K))
     bounds = basis.FeatureBounds.from_data(K)
     pf = cell_means(K, r, bins=10, min_count=1, ranges=list(zip(bounds.low, bounds.high)))
-    return pf, bounds, evolve.make_fit_data(pf, bounds, holdout=0.2, seed=0)
+    return pf, bounds, fitness.make_fit_data(pf, bounds, holdout=0.2, seed=0)
 
 
-def numpy_fitness_loop(genes: basis.Genes, data: evolve.FitData) -> np.ndarray:
+def numpy_fitness_loop(genes: basis.Genes, data: fitness.FitData) -> np.ndarray:
     """Reference: one genome at a time in numpy float64 (V on the cell grid, Gram, Cholesky)."""
     d, L = data.levels.shape
     cells = np.stack(np.unravel_index(np.arange(L**d), (L,) * d), axis=1)
@@ -71,7 +71,7 @@ def time_generations(data, strategy: str, chunk: int, repeats: int) -> dict:
     config = evolve.EvolveConfig(strategy=strategy, population=256, chunk=chunk, generations=chunk)
     built = evolve._strategy(config, 12, data.levels.shape[0])
     with jax.enable_x64(True):
-        jdata = evolve.FitData(*map(jnp.asarray, data))
+        jdata = fitness.FitData(*map(jnp.asarray, data))
         start = time.perf_counter()
         state = jax.block_until_ready(built.init(jax.random.key(0), jdata, 12))
         keys = jax.random.split(jax.random.key(1), chunk)
@@ -92,8 +92,8 @@ def time_fitness(data, repeats: int) -> dict:
     params = evolve.PaperGAParams(0.1, 0.9, 1.5, 3.49)
     with jax.enable_x64(True):
         genes = ga.random_genes(jax.random.key(3), (256, 12), params)
-        jdata = evolve.FitData(*map(jnp.asarray, data))
-        fit = jax.jit(evolve.population_fitness, static_argnames=("max_condition",))
+        jdata = fitness.FitData(*map(jnp.asarray, data))
+        fit = jax.jit(fitness.population_fitness, static_argnames=("max_condition",))
         start = time.perf_counter()
         batched = np.asarray(jax.block_until_ready(fit(genes, jdata, 12, max_condition=1e12)))
         compile_s = time.perf_counter() - start

@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from foothold import sim, trials  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
+from foothold.status import STATUS  # noqa: E402
 from foothold.terrain import primitive_grid  # noqa: E402
 
 
@@ -113,7 +114,7 @@ def bench(backend: str, n_trials: int, overrides: dict | None = None, end_to_end
         "run_s": run_s, "plan_s": plan_s, "trial_s": trial_s,
         "overrides": overrides or {}, "env_steps_per_s": env_steps / run_s, "trials_per_s": n_trials / run_s,
         "trials_per_s_end_to_end": None if trial_s is None else n_trials / trial_s,
-        "status_counts": None if result is None else {k: int((result.status == v).sum()) for k, v in trials.STATUS.items()},
+        "status_counts": None if result is None else {k: int((result.status == v).sum()) for k, v in STATUS.items()},
         "config": dataclasses.asdict(config), "metadata": run_metadata(),
     }
 

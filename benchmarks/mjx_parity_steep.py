@@ -27,6 +27,7 @@ from bench_trials import override_text, parse_overrides  # noqa: E402
 
 from foothold import trials  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
+from foothold.status import STATUS  # noqa: E402
 from foothold.terrain import primitive_grid  # noqa: E402
 
 
@@ -45,7 +46,7 @@ def compare(batch: trials.TrialBatch, overrides: dict) -> dict:
     c = trials.run_trials(batch, dataclasses.replace(config, backend="c"))
     m = trials.run_trials(batch, dataclasses.replace(config, backend="mjx"))
     ok = (c.status == 0) & (m.status == 0)
-    fell = trials.STATUS["fell"]
+    fell = STATUS["fell"]
     return {
         "overrides": overrides,
         "mjx_fell_worlds": int((m.status == fell).any(axis=1).sum()),

@@ -26,6 +26,7 @@ from trial_acceptance import classify  # noqa: E402
 
 from foothold import dataset  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
+from foothold.status import STATUS  # noqa: E402
 
 CLASSES = ("flat", "hole", "deep depression", "slope into", "slope away", "peak/edge")
 
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     samples = dataset.load_samples(args.data)
-    ok = samples["status"] == dataset.STATUS["ok"]
+    ok = samples["status"] == STATUS["ok"]
     features = SimpleNamespace(features=np.stack([samples[k] for k in ("k1", "k2", "k3")], -1)[ok])
     slippage = samples["slippage"][ok]
     manifest = dataset.read_manifest(args.data)

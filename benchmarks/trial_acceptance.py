@@ -26,6 +26,7 @@ from bench_trials import override_text, parse_overrides  # noqa: E402
 
 from foothold import robot, trials  # noqa: E402
 from foothold.runs import atomic_write_json  # noqa: E402
+from foothold.status import STATUS  # noqa: E402
 from foothold.terrain import primitive_grid  # noqa: E402
 
 
@@ -98,7 +99,7 @@ def main(argv=None):
     p10, p90 = np.percentile(disp_moving, [10, 90])
     report = {
         "config": dataclasses.asdict(config), "trials": args.trials, "seed": args.seed, "feet_ok": int(ok.sum()),
-        "status_counts": {k: int((moving.status == v).sum()) for k, v in trials.STATUS.items()},
+        "status_counts": {k: int((moving.status == v).sum()) for k, v in STATUS.items()},
         "wall_s": wall,
         "a_median_creep_mm": float(np.median(creep)),
         "a_creep_p90_mm": float(np.percentile(creep, 90)),
@@ -130,8 +131,8 @@ def main(argv=None):
         both = (mjx.status == 0) & (c_status == 0)
         a, b = c_slip[both], mjx.slippage[both]
         report["c_mjx"] = {"trials": n, "feet": int(both.sum()),
-                           "mjx_fell_worlds": int((mjx.status[:, 0] == trials.STATUS["fell"]).sum()),
-                           "c_fell_worlds": int((c_status[:, 0] == trials.STATUS["fell"]).sum()),
+                           "mjx_fell_worlds": int((mjx.status[:, 0] == STATUS["fell"]).sum()),
+                           "c_fell_worlds": int((c_status[:, 0] == STATUS["fell"]).sum()),
                            "spearman": float(spearmanr(a, b).statistic),
                            "median_abs_diff": float(np.median(np.abs(a - b))),
                            "median_slippage_c": float(np.median(a)),
@@ -142,7 +143,7 @@ def main(argv=None):
             sel = (heights == h)[:, None] & both
             report["c_mjx"]["by_height"][f"{h:.2f}"] = {
                 "worlds": int((heights == h).sum()),
-                "mjx_fell_worlds": int((mjx.status[heights == h, 0] == trials.STATUS["fell"]).sum()),
+                "mjx_fell_worlds": int((mjx.status[heights == h, 0] == STATUS["fell"]).sum()),
                 "spearman": float(spearmanr(c_slip[sel], mjx.slippage[sel]).statistic)}
     atomic_write_json(args.out, report)
     print(json.dumps({k: v for k, v in report.items() if k != "config"}, indent=1))

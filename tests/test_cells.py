@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from foothold.dataset import DatasetError, PfPoints, cell_means
+from foothold.cells import CellMeansError, PfPoints, cell_means
+from foothold.dataset import DatasetError
 
 
 def _brute_force(K, r, edges, min_count):
@@ -86,7 +87,7 @@ def test_constant_feature_gets_one_cell():
     ],
 )
 def test_bad_input_raises(K, r, kwargs):
-    with pytest.raises(DatasetError):
+    with pytest.raises(CellMeansError):  # a DatasetError
         cell_means(K, r, **kwargs)
 
 
@@ -108,3 +109,7 @@ def test_order_free_and_mass_conserving(seed, n, bins):
     np.testing.assert_allclose(pf.mean, shuffled.mean, rtol=1e-12)
     assert pf.count.sum() == n
     assert np.sum(pf.mean * pf.count) == pytest.approx(r.sum(), rel=1e-10)
+
+
+def test_cell_means_error_is_a_dataset_error():
+    assert issubclass(CellMeansError, DatasetError)

@@ -134,3 +134,13 @@ def test_schema_has_units_for_every_field():
     assert set(described) == set(dataset.TRIAL_FIELDS)
     assert all(entry["unit"] for entry in described.values())
     assert described["slippage"]["shape"] == ["trials", 6]
+
+
+def test_status_codes_have_one_owner():
+    """trials sets, dataset documents and every reader filters on the one table of
+    foothold.status; the schema's documentation lists every code."""
+    from foothold import status, trials
+
+    assert trials.STATUS is status.STATUS
+    doc = dataset.TRIAL_FIELDS["status"].doc
+    assert all(f"{code} {name}" in doc for name, code in status.STATUS.items())

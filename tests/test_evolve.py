@@ -1,11 +1,11 @@
-"""EA over the basis (paper §4.2): operators, batched fitness, strategies, checkpoints, fits."""
+"""EA over the basis (paper §4.2): operators, strategies, checkpoints, fits."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from foothold import basis, evolve
+from foothold import evolve, fitness
 from foothold.basis import DecisionSurface
 from foothold.evolve import EvolveConfig, EvolveError, PaperGA, PaperGAParams
 
@@ -25,39 +25,12 @@ def small_problem():
     K = rng.uniform([-0.05, 0.0], [0.05, 0.2], size=(3000, 2))
     r = _planted(K) + 0.01 * rng.normal(size=len(K))
     pf, bounds = evolve.prepare_pf(K, r, SMALL)
-    return K, r, pf, bounds, evolve.make_fit_data(pf, bounds, holdout=0.2, seed=0)
+    return K, r, pf, bounds, fitness.make_fit_data(pf, bounds, holdout=0.2, seed=0)
 
 
 def _random_genes(key, shape, d, config=SMALL):
     ga = PaperGA(config.population, shape[-1], d)
     return ga.random_genes(key, shape, PaperGAParams(0.1, 0.9, config.a_bound, config.b_max))
-
-
-def test_population_fitness_is_the_vmapped_genome_errors_and_matches_lstsq(small_problem):
-    *_, data = small_problem
-    with jax.enable_x64(True):
-        genes = _random_genes(jax.random.key(0), (6, 5), 2)
-        jdata = evolve.FitData(*map(jnp.asarray, data))
-        batched = np.asarray(evolve.population_fitness(genes, jdata, 5, 1e12))
-        one_by_one = [float(evolve.genome_errors(jax.tree.map(lambda x: x[i], genes), jdata, 5, 1e12).train_l1)
-                      for i in range(6)]
-        V = np.asarray(basis.design_matrix_grid(jax.tree.map(lambda x: x[0], genes), jnp.asarray(data.levels)))
-    np.testing.assert_allclose(batched, one_by_one, rtol=1e-9)
-    train = data.train > 0
-    coef, *_ = np.linalg.lstsq(V[train], data.r[train], rcond=None)
-    assert batched[0] == pytest.approx(np.abs(V[train] @ coef - data.r[train]).sum(), rel=1e-6)
-
-
-def test_masked_genes_do_not_count(small_problem):
-    *_, data = small_problem
-    with jax.enable_x64(True):
-        genes = _random_genes(jax.random.key(1), (5,), 2)
-        other = genes._replace(a=genes.a.at[3:].set(0.7), kind=genes.kind.at[3:].set(2))
-        jdata = evolve.FitData(*map(jnp.asarray, data))
-        e1 = evolve.genome_errors(genes, jdata, 3, 1e12)
-        e2 = evolve.genome_errors(other, jdata, 3, 1e12)
-    assert float(e1.train_l1) == pytest.approx(float(e2.train_l1), rel=1e-12)
-    assert np.all(np.asarray(e1.coef)[4:] == 0)
 
 
 def test_paper_ga_operators_respect_bounds_crossover_and_elitism():
@@ -92,7 +65,7 @@ def test_every_strategy_improves_on_its_first_generation(small_problem, strategy
     result = evolve.evolve(jax.random.key(0), data, 3, config, n_genes=5, progress=False)
     assert result.history.shape == (20,)
     assert result.fitness <= result.history[0]
-    assert result.fitness < evolve.INVALID_FITNESS
+    assert result.fitness < fitness.INVALID_FITNESS
     assert result.genes.kind.shape == (5, 2)
 
 
@@ -150,7 +123,7 @@ def test_fit_small_problem_end_to_end(small_problem):
 
 def test_count_weights_normalised_and_used(small_problem):
     _, _, pf, bounds, uniform = small_problem
-    weighted = evolve.make_fit_data(pf, bounds, holdout=0.2, seed=0, cell_weights="count")
+    weighted = fitness.make_fit_data(pf, bounds, holdout=0.2, seed=0, cell_weights="count")
     used = (uniform.train + uniform.heldout) > 0
     total = weighted.train + weighted.heldout
     assert total[used].mean() == pytest.approx(1.0)

@@ -20,11 +20,8 @@ problem (``least_squares``) and, batched, for a whole EA population (``populatio
 MJX cannot run with jax_enable_x64, so float64 is scoped with ``jax.enable_x64(True)`` around
 the calls into this module instead of being switched on globally.
 
-The last section holds the EA's fitness on the pf grid (``FitData``, ``genome_errors``,
-``population_fitness``): the paper's sum of distances sum |P(pf) - r| with c from the Gram
-least squares on the training cells, one compiled shape for every m and data set of a grid.
-There V is never formed: G, h and V c come from the per-feature factors (``grid_gram``,
-``grid_values``), with one matrix product for the whole population.
+The EA's fitness over these pieces is ``foothold.fitness``; on the pf grid V is never formed
+there: G, h and V c come from the per-feature factors (``grid_gram``, ``grid_values``).
 """
 
 from __future__ import annotations
@@ -38,11 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foothold.dataset import PfPoints
-
 TYPES = ("power", "sin", "exp")  # paper eqs. (11), (12), (13)
 POWER, SIN, EXP = 0, 1, 2
-INVALID_FITNESS = 1e30  # finite, so rank-based fitness shaping stays well defined
 DEFAULT_MAX_CONDITION = 1e12  # of the column-scaled Gram matrix; float64 keeps ~4 digits there
 CONDITION_BOUND_MARGIN = 4.0  # round-off headroom before the cheap condition bound is trusted
 EXACT_CONDITION_SUBSET = 8  # flagged matrices of a batch whose eigenvalues are computed alone
@@ -439,78 +433,3 @@ class DecisionSurface:
             if isinstance(exc, BasisError):
                 raise
             raise BasisError(f"malformed decision surface: {type(exc).__name__}: {exc}") from exc
-
-
-# --- pf grid data and the EA's fitness ------------------------------------------------------
-
-
-class FitData(NamedTuple):
-    """pf points on the full cell grid (fixed shapes): ``levels[j]`` are the normalised bin
-    centres of feature j (padded to a common L); ``r``, ``train``, ``heldout`` are per cell of the
-    L**d grid in C order; cells without a pf point (or padding) have weight 0 in both."""
-
-    levels: np.ndarray  # (d, L) float64
-    r: np.ndarray  # (L**d,) mean slippage per cell
-    train: np.ndarray  # (L**d,) 0/1
-    heldout: np.ndarray  # (L**d,) 0/1
-
-
-def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: int,
-                  cell_weights: str = "uniform") -> FitData:
-    """Normalises the grid of pf points and splits its cells train / held-out at random.
-
-    Every pf point weighs 1 in the paper; ``cell_weights`` "count" / "sqrt_count" weigh it by
-    (the square root of) its sample count instead, normalised to a mean weight of 1, so that
-    sparsely sampled cells at the rim of the K range do not pull the surface as hard."""
-    d = len(pf.edges)
-    n_levels = max(len(e) - 1 for e in pf.edges)
-    levels = np.stack([
-        np.pad(normalise(lv, bounds.low[j], bounds.high[j]),
-               (0, n_levels - len(lv)), mode="edge")
-        for j, lv in enumerate(pf.levels)
-    ])
-    k = len(pf.mean)
-    n_held = int(round(holdout * k)) if holdout > 0 else 0
-    if holdout > 0 and (n_held < 1 or k - n_held < 2):
-        raise BasisError(f"{k} pf points are too few for a {holdout:.0%} held-out split")
-    held = np.zeros(k, bool)
-    held[np.random.default_rng(seed).permutation(k)[:n_held]] = True
-    cells = np.ravel_multi_index(pf.index.T, (n_levels,) * d)
-    r, train, heldout = (np.zeros(n_levels**d) for _ in range(3))
-    weight = {"uniform": np.ones(k), "count": pf.count.astype(np.float64),
-              "sqrt_count": np.sqrt(pf.count.astype(np.float64))}[cell_weights]
-    weight = weight / weight.mean()
-    r[cells], train[cells], heldout[cells] = pf.mean, weight * ~held, weight * held
-    return FitData(levels, r, train, heldout)
-
-
-class GenomeErrors(NamedTuple):
-    train_l1: jax.Array  # sum |P - r| over training pf points (the paper's fitness)
-    heldout_l1: jax.Array
-    train_sse: jax.Array  # sum (P - r)^2 over training points (for AIC)
-    coef: jax.Array
-    ok: jax.Array
-
-
-def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -> GenomeErrors:
-    """Coefficients by Gram least squares on the training cells, then errors, for one genome
-    (m, d) or a batch (*batch, m, d) at once (one matrix product for the whole batch, see
-    ``grid_gram``). Genes past ``n_active`` are masked out, so every m runs on one compiled shape."""
-    F = grid_factors(genes, data.levels)
-    active = jnp.arange(F.shape[-1]) <= n_active  # column 0 is the constant
-    G, h, ok = grid_gram(F, data.train, data.train * data.r)
-    sol = solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok, exact_condition=False)
-    used = (data.train + data.heldout) > 0
-    err = jnp.where(used, grid_values(F, sol.coef) - data.r, 0.0)
-    ok = sol.ok & jnp.all(jnp.isfinite(err), axis=-1)
-    def total(per_cell):  # over the grid cells of each genome
-        return jnp.where(ok, jnp.sum(per_cell, axis=-1), INVALID_FITNESS)
-
-    l1 = jnp.abs(err)
-    return GenomeErrors(total(data.train * l1), total(data.heldout * l1), total(data.train * err**2),
-                        sol.coef, ok)
-
-
-def population_fitness(genes: Genes, data: FitData, n_active, max_condition: float):
-    """Fitness of a population (P, m, d) of genomes, all in one batch."""
-    return genome_errors(genes, data, n_active, max_condition).train_l1

@@ -31,6 +31,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 
 from foothold import dataset, runs, sim, terrain, trials
+from foothold.status import STATUS
 
 N_FEET = dataset.N_FEET
 
@@ -181,8 +182,8 @@ def shard_arrays(plan: SweepPlan, rows: np.ndarray, valid: np.ndarray, batch: tr
         "status": np.asarray(result.status, dtype=np.int8),
     }
     bad = dataset.nonfinite_samples(arrays)
-    ok = arrays["status"] == trials.STATUS["ok"]
-    arrays["status"] = np.where(bad & ok, np.int8(trials.STATUS["nonfinite"]), arrays["status"]).astype(np.int8)
+    ok = arrays["status"] == STATUS["ok"]
+    arrays["status"] = np.where(bad & ok, np.int8(STATUS["nonfinite"]), arrays["status"]).astype(np.int8)
     return arrays
 
 
@@ -229,7 +230,7 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
         "schema": dataset.schema(),
         "sample_fields": {k: {"unit": u, "doc": d} for k, (u, d) in dataset.SAMPLE_FIELDS.items()},
         "primitives": list(terrain.PRIMITIVES),
-        "status_codes": dict(trials.STATUS),
+        "status_codes": dict(STATUS),
         "config": runs.to_jsonable(config),
         "config_hash": runs.config_hash(config),
         "seed": config.seed,
@@ -314,7 +315,7 @@ def collect_primitives(
 
     already = sum(int(r["n_valid"]) for r in manifest["shards"])
     grid = terrain.primitive_grid()
-    nonfinite_code = str(trials.STATUS["nonfinite"])
+    nonfinite_code = str(STATUS["nonfinite"])
     with tqdm(total=config.n_trials, initial=already, unit="trial", desc="primitive sweep",
               disable=not progress, dynamic_ncols=True) as bar:
         for index in todo:

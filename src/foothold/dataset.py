@@ -1,13 +1,10 @@
-"""Datasets of stance-trial samples (paper §4.1) and their reduction to pf points (paper §4.2).
+"""Datasets of stance-trial samples (paper §4.1): schema, shards, manifest, loader.
 
-Two sections, two owners:
-
-* shards / manifest / loader (collect helper): a sweep writes fixed-size ``.npz`` shards of
-  per-trial arrays plus a ``manifest.json`` (schema with units, config hash, seed, versions,
-  backend, per-shard sha256, counts). :func:`load_samples` verifies every checksum and returns one
-  flat array per field with one row per foot sample (K1..K4, slippage, status, primitive, leg...).
-* cell means (learning helper): the discretisation of the K space into a regular grid whose
-  populated cells give the pf points of the decision surface.
+A sweep writes fixed-size ``.npz`` shards of per-trial arrays plus a ``manifest.json`` (schema
+with units, config hash, seed, versions, backend, per-shard sha256, counts). :func:`load_samples`
+verifies every checksum and returns one flat array per field with one row per foot sample
+(K1..K4, slippage, status, primitive, leg...). Their reduction to the pf points of learning is
+``foothold.cells``.
 """
 
 from __future__ import annotations
@@ -23,9 +20,8 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from foothold import runs
+from foothold.status import STATUS, describe_codes
 
-# --- shards, manifest, loader (collect helper) --------------------------------------------
-#
 # A shard holds a fixed number of trials (``shard_trials``); the last shard of a sweep is padded
 # with copies of a real trial marked ``trial = -1`` so every shard (and every simulated batch) has
 # the same shape. Padding rows never reach :func:`load_samples`' output.
@@ -65,7 +61,7 @@ TRIAL_FIELDS: dict[str, FieldSpec] = {
     "f": FieldSpec("float32", (N_FEET, 3), "m", "desired foot movement f_i during the stance phase"),
     "slippage": FieldSpec("float32", (N_FEET,), "1", "|p_end - p_start| / |f_i| (paper §4)"),
     "features": FieldSpec("float32", (N_FEET, 4), "m,m,rad,m", "K1, K2, K3, K4 of the foothold cell"),
-    "status": FieldSpec("int8", (N_FEET,), "1", "foothold.trials.STATUS: 0 ok, 1 nonfinite, 2 fell, 3 unreachable"),
+    "status": FieldSpec("int8", (N_FEET,), "1", f"foothold.status.STATUS: {describe_codes()}"),
 }
 
 # One row per foot sample in load_samples' output.
@@ -75,7 +71,7 @@ SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
     "k3": ("rad", "K3 (3)-(4): angle between f and the surface normal ahead"),
     "k4": ("m", "K4 (5): horizontal distance from the nominal foothold"),
     "slippage": ("1", "|p_end - p_start| / |f_i|"),
-    "status": ("1", "foothold.trials.STATUS code, 0 = ok"),
+    "status": ("1", f"foothold.status.STATUS code, {STATUS['ok']} = ok"),
     "kind": ("1", "index into foothold.terrain.PRIMITIVES"),
     "height": ("m", "primitive height"),
     "rotation": ("deg", "primitive rotation"),
@@ -89,8 +85,6 @@ SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
     "f": ("m", "(N, 3) desired foot movement"),
 }
 
-# Per-foot trial status codes (foothold.trials sets them; every reader filters on STATUS["ok"]).
-STATUS = {"ok": 0, "nonfinite": 1, "fell": 2, "unreachable": 3}
 _FLOAT_RESULT_FIELDS = ("p_start", "p_end", "f", "slippage", "features")
 
 
@@ -285,117 +279,3 @@ def load_samples(run_dir: str | os.PathLike, *, allow_incomplete: bool = False) 
         raise DatasetError(f"{run_dir} holds no shards yet")
     parts = [trials_to_samples(read_shard(run_dir, rec)) for rec in records]
     return {name: np.concatenate([p[name] for p in parts], axis=0) for name in parts[0]}
-
-
-# --- cell means (learning helper) ------------------------------------------------------------
-#
-# Learning does not fit the raw cloud (paper §4.2, Fig. 6): the feature space (K1, K2, K3) -- or
-# (K1, K2) -- is divided into a regular grid, the mean slippage of the samples in each populated
-# cell is placed at the cell centre, and only these points pf = [pf_1 .. pf_k] are kept.
-
-from collections.abc import Sequence  # noqa: E402  (this section is self-contained)
-
-
-class PfPoints(NamedTuple):
-    """Cell means of a sample cloud (paper §4.2).
-
-    ``centers[i]`` is the centre of populated cell ``i`` in feature units (K1, K2 in m, K3 in
-    rad); ``mean[i]`` the mean slippage of its samples; ``count[i]`` how many samples it holds;
-    ``index[i, j]`` the cell's bin along feature ``j``; ``edges[j]`` the ``bins_j + 1`` bin
-    edges of feature ``j``.
-    """
-
-    centers: np.ndarray  # (k, d) float64
-    mean: np.ndarray  # (k,) float64
-    count: np.ndarray  # (k,) int64
-    index: np.ndarray  # (k, d) int64
-    edges: tuple[np.ndarray, ...]  # d arrays of bins_j + 1 edges
-
-    @property
-    def levels(self) -> tuple[np.ndarray, ...]:
-        """Bin centres per feature: the only values each feature takes among the pf points."""
-        return tuple(0.5 * (e[:-1] + e[1:]) for e in self.edges)
-
-
-def _as_bins(bins: int | Sequence[int], d: int) -> tuple[int, ...]:
-    per_feature = (bins,) * d if np.isscalar(bins) else tuple(bins)
-    if len(per_feature) != d:
-        raise DatasetError(f"bins: need one count per feature ({d}), got {len(per_feature)}")
-    out = []
-    for b in per_feature:
-        if int(b) != b or int(b) < 1:
-            raise DatasetError(f"bins must be positive integers, got {per_feature}")
-        out.append(int(b))
-    return tuple(out)
-
-
-def cell_means(
-    K: np.ndarray,
-    r: np.ndarray,
-    *,
-    bins: int | Sequence[int] = 12,
-    ranges: Sequence[tuple[float, float]] | None = None,
-    min_count: int = 3,
-) -> PfPoints:
-    """Means of ``r`` over a regular grid of the feature space (paper §4.2, Fig. 6).
-
-    ``K``: (N, d) features of the samples, ``r``: (N,) their slippage. ``ranges``: per-feature
-    (low, high) of the grid; by default the finite data range. Samples with non-finite values
-    or outside ``ranges`` are ignored; cells with fewer than ``min_count`` samples are dropped.
-    The upper edge is inclusive so the largest sample lands in the last cell.
-    """
-    K = np.asarray(K, dtype=np.float64)
-    r = np.asarray(r, dtype=np.float64)
-    if K.ndim != 2 or K.shape[1] < 1:
-        raise DatasetError(f"K must be (N, d) with d >= 1, got shape {K.shape}")
-    if r.shape != (K.shape[0],):
-        raise DatasetError(f"r must be (N,) = ({K.shape[0]},), got shape {r.shape}")
-    if int(min_count) != min_count or min_count < 1:
-        raise DatasetError(f"min_count must be a positive integer, got {min_count}")
-    d = K.shape[1]
-    n_bins = _as_bins(bins, d)
-
-    finite = np.isfinite(K).all(axis=1) & np.isfinite(r)
-    if not finite.any():
-        raise DatasetError("no sample has finite features and slippage")
-    if ranges is None:
-        lo, hi = K[finite].min(axis=0), K[finite].max(axis=0)
-    else:
-        ranges_arr = np.asarray(ranges, dtype=np.float64)
-        if ranges_arr.shape != (d, 2) or not np.isfinite(ranges_arr).all():
-            raise DatasetError(f"ranges must be {d} finite (low, high) pairs, got {ranges!r}")
-        lo, hi = ranges_arr[:, 0], ranges_arr[:, 1]
-        if (hi < lo).any():
-            raise DatasetError(f"ranges need low <= high, got {ranges!r}")
-    # A feature that never varies still gets a cell of non-zero width around its value.
-    flat = hi - lo <= 0
-    lo, hi = np.where(flat, lo - 0.5, lo), np.where(flat, hi + 0.5, hi)
-    edges = tuple(np.linspace(lo[j], hi[j], n_bins[j] + 1) for j in range(d))
-
-    inside = finite & ((K >= lo) & (K <= hi)).all(axis=1)
-    K_in, r_in = K[inside], r[inside]
-    width = (hi - lo) / np.asarray(n_bins)
-    index = np.floor((K_in - lo) / width).astype(np.int64)
-    index = np.clip(index, 0, np.asarray(n_bins) - 1)  # K == high falls in the last cell
-
-    flat_index = np.ravel_multi_index(index.T, n_bins) if len(K_in) else np.zeros(0, np.int64)
-    cells, inverse, count = np.unique(flat_index, return_inverse=True, return_counts=True)
-    sums = np.bincount(inverse, weights=r_in, minlength=len(cells))
-    keep = count >= min_count
-    if not keep.any():
-        raise DatasetError(
-            f"no cell holds >= {min_count} samples ({int(inside.sum())} usable samples, "
-            f"bins {n_bins}); use fewer bins or a smaller min_count"
-        )
-    cell_index = np.stack(np.unravel_index(cells[keep], n_bins), axis=1).astype(np.int64)
-    centers = np.stack(
-        [0.5 * (edges[j][cell_index[:, j]] + edges[j][cell_index[:, j] + 1]) for j in range(d)],
-        axis=1,
-    )
-    return PfPoints(
-        centers=centers,
-        mean=sums[keep] / count[keep],
-        count=count[keep].astype(np.int64),
-        index=cell_index,
-        edges=edges,
-    )

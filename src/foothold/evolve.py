@@ -2,7 +2,8 @@
 
 The EA searches the genes of P(K) = c_0 + sum_i c_i phi_i(K) (see ``foothold.basis``); for each
 candidate genome the coefficients c come from the float64 Gram least squares on the training pf
-points, and the fitness is the paper's sum of distances sum |P(pf) - r| over them. A whole
+points, and the fitness is the paper's sum of distances sum |P(pf) - r| over them
+(``foothold.fitness``). A whole
 population is scored in one ``vmap``; generations run in jitted ``lax.scan`` chunks, all in one
 ``jax.enable_x64`` scope (MJX elsewhere in the process stays float32).
 
@@ -33,11 +34,9 @@ import numpy as np
 from flax import struct
 
 from foothold import basis, runs
-from foothold.basis import (  # noqa: F401  (FitData ... population_fitness: re-exported)
-    EXP, INVALID_FITNESS, DecisionSurface, FeatureBounds, FitData, Genes, GenomeErrors,
-    genome_errors, make_fit_data, population_fitness,
-)
-from foothold.dataset import PfPoints, cell_means
+from foothold.basis import EXP, DecisionSurface, FeatureBounds, Genes
+from foothold.cells import PfPoints, cell_means
+from foothold.fitness import FitData, genome_errors, make_fit_data, population_fitness
 
 STRATEGIES = ("paper", "cma_es", "simple_ga", "open_es")
 CELL_WEIGHTS = ("uniform", "count", "sqrt_count")

@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from foothold import runs  # noqa: E402
-from foothold.dataset import STATUS  # noqa: E402
+from foothold.status import STATUS  # noqa: E402
 
 # --- terrain: height maps, K1-K3 maps, primitive gallery -----------------------------------
 
@@ -261,7 +261,7 @@ def slippage_by_primitive(samples: Mapping[str, np.ndarray], path: str | os.Path
 def decision_surface_figure(surface, pf, path: str | os.PathLike, *, fixed=None,
                             resolution: int = 40) -> None:
     """Paper Fig. 7: the learned P over (K1, K2) with its pf points. ``surface`` has
-    ``predict(K)`` and ``bounds``; ``pf`` is a ``foothold.dataset.PfPoints``. Features past K2
+    ``predict(K)`` and ``bounds``; ``pf`` is a ``foothold.cells.PfPoints``. Features past K2
     are held at ``fixed`` (default: their median over the pf points); pf points are drawn at
     their own K1, K2 whatever their K3; the infeasible region K2 < |K1| is left blank."""
     low, high = np.asarray(surface.bounds.low), np.asarray(surface.bounds.high)

@@ -31,7 +31,7 @@ import numpy as np
 
 from foothold import runs
 from foothold.basis import DecisionSurface, Genes, surface_values, within_bounds
-from foothold.dataset import STATUS
+from foothold.status import STATUS
 from foothold.evolve import EvolveConfig
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from foothold import robot, sim
-from foothold.dataset import STATUS
+from foothold.status import STATUS
 from foothold.terrain import cell_of as terrain_cell_of
 
 WORLD_CELL = 0.005  # m
