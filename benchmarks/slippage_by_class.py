@@ -26,6 +26,7 @@ from trial_acceptance import classify  # noqa: E402
 
 from foothold import dataset  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
+from foothold.scorer import FEATURES  # noqa: E402
 from foothold.status import STATUS  # noqa: E402
 
 CLASSES = ("flat", "hole", "deep depression", "slope into", "slope away", "peak/edge")
@@ -44,7 +45,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     samples = dataset.load_samples(args.data)
     ok = samples["status"] == STATUS["ok"]
-    features = SimpleNamespace(features=np.stack([samples[k] for k in ("k1", "k2", "k3")], -1)[ok])
+    features = SimpleNamespace(features=np.stack([samples[k] for k in FEATURES], -1)[ok])
     slippage = samples["slippage"][ok]
     manifest = dataset.read_manifest(args.data)
     report = {"benchmark": "slippage_by_class", "data": str(args.data), "backend": manifest.get("backend"),

@@ -60,7 +60,7 @@ def test_python_dash_m_runs_the_same_command_line(tmp_path):
 def test_cli_presets_and_defaults_come_from_the_configs(capsys):
     """The CLI's preset names are the registry's, and a flag left out leaves the config's own
     default in place (the CLI holds no copy of it; --help prints the config's value)."""
-    from foothold import evolve, scorer
+    from foothold import evolve, score
 
     assert set(cli.PIPELINE_PRESETS) == set(pipeline.presets())
     assert cli.FIT_STRATEGIES == evolve.STRATEGIES
@@ -68,9 +68,9 @@ def test_cli_presets_and_defaults_come_from_the_configs(capsys):
     assert cli._given(args, "population", "generations", "n_genes") == {"population": 32}
     assert str(args.generations) == str(evolve.EvolveConfig().generations)
     assert str(args.n_genes) == ",".join(map(str, evolve.EvolveConfig().n_genes))
-    score = cli.build_parser().parse_args(["score", "--terrain", "t", "--scorer", "s", "--out", "o"])
-    assert cli._given(score, "f", "center", "leg") == {}
-    assert str(score.leg) == scorer.ScoreRunConfig(terrain="t", scorer="s").leg
+    score_args = cli.build_parser().parse_args(["score", "--terrain", "t", "--scorer", "s", "--out", "o"])
+    assert cli._given(score_args, "f", "center", "leg") == {}
+    assert str(score_args.leg) == score.ScoreRunConfig(terrain="t", scorer="s").leg
     with pytest.raises(SystemExit):
         cli.main(["fit", "--help"])
     assert f"(default {evolve.EvolveConfig().population})" in capsys.readouterr().out

@@ -102,7 +102,7 @@ def _add_terrain(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--terrain", required=True, help="terrain PATH.npy (with its .json)")
     show.add_argument("--out", required=True, help="output folder (a run folder)")
     show.add_argument("--f", type=float, nargs=3, metavar=("FX", "FY", "FZ"),
-                      default=_Default("foothold.plots:TerrainShowConfig", "f", sep=" "),
+                      default=_Default("foothold.terrain_report:TerrainShowConfig", "f", sep=" "),
                       help="foot movement vector for K3, world frame (default %(default)s)")
     show.set_defaults(func=_cmd_terrain_show)
     gallery = actions.add_parser("gallery", help="one PNG of the seven ground primitives")
@@ -125,10 +125,10 @@ def _cmd_terrain_make(args: argparse.Namespace) -> int:
 
 
 def _cmd_terrain_show(args: argparse.Namespace) -> int:
-    from foothold import plots
+    from foothold import terrain_report
 
-    config = plots.TerrainShowConfig(terrain=args.terrain, out=args.out, **_given(args, "f"))
-    for path in plots.terrain_show(config):
+    config = terrain_report.TerrainShowConfig(terrain=args.terrain, out=args.out, **_given(args, "f"))
+    for path in terrain_report.terrain_show(config):
         print(path)
     return 0
 
@@ -204,7 +204,7 @@ def _names(text: str) -> tuple[str, ...]:
 @_group
 def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     fit = sub.add_parser("fit", help="learn the decision surface from a dataset (paper §4.2)")
-    run_default = functools.partial(_Default, "foothold.scorer:FitRunConfig")
+    run_default = functools.partial(_Default, "foothold.fit:FitRunConfig")
     ea_default = functools.partial(_Default, "foothold.evolve:EvolveConfig")
     fit.add_argument("--data", required=True, help="dataset run folder, e.g. runs/sweep_paper")
     fit.add_argument("--out", required=True, help="fit run folder, e.g. runs/fit_paper")
@@ -240,7 +240,7 @@ def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     score.add_argument("--terrain", required=True, help="terrain .npy (with its .json sidecar)")
     score.add_argument("--scorer", required=True, help="scorer.json written by `foothold fit`")
     score.add_argument("--out", required=True, help="output folder")
-    score_default = functools.partial(_Default, "foothold.scorer:ScoreRunConfig")
+    score_default = functools.partial(_Default, "foothold.score:ScoreRunConfig")
     score.add_argument("--f", type=_floats, default=score_default("f"),
                        help="foot movement in stance fx,fy,fz (world frame, m; default %(default)s)")
     score.add_argument("--center", type=_floats, default=score_default("center", text="the terrain's centre"),
@@ -251,14 +251,13 @@ def _add_fit_score(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from foothold import evolve, scorer
+    from foothold import evolve, fit
 
     ea = evolve.EvolveConfig(**_given(args, "strategy", "population", "generations", "n_genes",
                                       "selection", "cell_weights", "bins", "min_count",
                                       "refine_steps", "seed"))
-    config = scorer.FitRunConfig(data=args.data, evolve=ea,
-                                 **_given(args, "features", "threshold_quantile"))
-    fitted = scorer.fit_run(config, args.out, progress=not args.no_progress)
+    config = fit.FitRunConfig(data=args.data, evolve=ea, **_given(args, "features", "threshold_quantile"))
+    fitted = fit.fit_run(config, args.out, progress=not args.no_progress)
     meta = fitted.surface.metadata
     print(f"{args.out}: m = {meta['n_genes']}, train MAE {meta['train_mae']:.4g}, "
           f"held-out MAE {meta['heldout_mae']:.4g}")
@@ -266,11 +265,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_score(args: argparse.Namespace) -> int:
-    from foothold import scorer
+    from foothold import score
 
-    config = scorer.ScoreRunConfig(terrain=args.terrain, scorer=args.scorer,
-                                   **_given(args, "f", "center", "leg"))
-    result = scorer.score_run(config, args.out)
+    config = score.ScoreRunConfig(terrain=args.terrain, scorer=args.scorer, **_given(args, "f", "center", "leg"))
+    result = score.score_run(config, args.out)
     print(f"{args.out}: foothold at local-map cell {result.best_rc[0].tolist()}, Q = {float(result.best_q[0]):.4g}")
     return 0
 

@@ -24,6 +24,7 @@ from typing import Any
 
 from foothold import runs
 from foothold.evolve import EvolveConfig
+from foothold.scorer import FEATURES, check_features
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_TERRAIN = REPO_ROOT / "terrains" / "rough_default.npy"
@@ -36,17 +37,17 @@ class PipelineError(ValueError):
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class PipelineConfig:
     sweep: str = "quick"  # foothold.collect.PRESETS name
-    features: tuple[str, ...] = ("k1", "k2", "k3")
+    features: tuple[str, ...] = FEATURES
     evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
     terrain: str = str(DEFAULT_TERRAIN)
     backend: str = "auto"  # trial backend: auto (MuJoCo C on CPU, MJX on GPU), c, mjx, warp
     f: tuple[float, float, float] = (-0.04, 0.0, 0.0)  # stance foot movement for the maps, m
 
     def __post_init__(self):
-        from foothold import collect, scorer, sim
+        from foothold import collect, sim
 
         collect.preset(self.sweep)  # SweepConfigError for an unknown preset name
-        scorer.check_features(self.features)
+        check_features(self.features)
         if not isinstance(self.evolve, EvolveConfig):
             raise PipelineError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
         if self.backend not in sim.BACKENDS:
@@ -78,7 +79,7 @@ def preset(name: str) -> PipelineConfig:
 def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False,
                  progress: bool = True) -> dict[str, Any]:
     """Runs every stage into ``out``/{terrain,sweep,fit,score}; returns the summary."""
-    from foothold import collect, plots, scorer
+    from foothold import collect, fit, score, terrain_report
     from foothold.terrain import load_terrain
 
     config = preset(config) if isinstance(config, str) else config
@@ -104,17 +105,17 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
     terrain_dir = root / "terrain"
     stage("terrain")(lambda: (runs.prepare_run(terrain_dir, {"terrain": config.terrain, "f": config.f},
                                                kind="terrain", resume=True),
-                              plots.terrain_report(terrain, terrain_dir, config.f)))
+                              terrain_report.write_report(terrain, terrain_dir, config.f)))
     sweep_dir = stage("sweep")(lambda: collect.collect_primitives(
         config.sweep, root / "sweep", resume=resume or (root / "sweep" / "config.json").exists(),
         backend=config.backend, progress=progress))
-    fit_config = scorer.FitRunConfig(data=str(sweep_dir), features=config.features, evolve=config.evolve)
-    stage("fit")(lambda: scorer.fit_run(fit_config, root / "fit", progress=progress))
-    score_config = scorer.ScoreRunConfig(terrain=config.terrain, scorer=str(root / "fit" / "scorer.json"),
+    fit_config = fit.FitRunConfig(data=str(sweep_dir), features=config.features, evolve=config.evolve)
+    stage("fit")(lambda: fit.fit_run(fit_config, root / "fit", progress=progress))
+    score_config = score.ScoreRunConfig(terrain=config.terrain, scorer=str(root / "fit" / "scorer.json"),
                                          f=config.f)
-    stage("score")(lambda: scorer.score_run(score_config, root / "score"))
+    stage("score")(lambda: score.score_run(score_config, root / "score"))
 
-    fit = json.loads((root / "fit" / "fit.json").read_text())
+    fit_report = json.loads((root / "fit" / "fit.json").read_text())
     manifest = json.loads((sweep_dir / "manifest.json").read_text())
     local = json.loads((root / "score" / "local_map.json").read_text())
     summary = {
@@ -122,9 +123,9 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
         "trials": manifest.get("n_trials"),
         "sample_counts": manifest.get("counts"),
         "backend": manifest.get("backend"),
-        "fit": {k: fit["surface"].get(k) for k in ("strategy", "n_genes", "train_mae", "heldout_mae",
+        "fit": {k: fit_report["surface"].get(k) for k in ("strategy", "n_genes", "train_mae", "heldout_mae",
                                                     "n_pf_points")},
-        "primitive_ranking_holds": fit.get("primitive_ranking", {}).get("holds"),
+        "primitive_ranking_holds": fit_report.get("primitive_ranking", {}).get("holds"),
         "local_map": {k: local.get(k) for k in ("leg", "best_xy", "best_q", "verdict_counts")},
         "seconds": timings,
         "figures": sorted(str(p.relative_to(root)) for p in root.rglob("*.png")),

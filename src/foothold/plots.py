@@ -6,7 +6,6 @@ arrays or dicts of them and writes one image atomically via ``foothold.runs.atom
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from typing import Mapping, Sequence
 
@@ -93,41 +92,6 @@ def feature_map_figure(terrain, maps: Mapping[str, np.ndarray], f, path: str | o
     fig.tight_layout()
     runs.atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
-
-
-def terrain_report(terrain, out_dir: str | os.PathLike, f=(1.0, 0.0, 0.0)) -> list[str]:
-    """Writes ``terrain.png`` and ``features.png`` (K1-K3 for movement vector f, world frame)
-    into ``out_dir`` and the maps themselves as ``features.npz``; returns the paths written."""
-    import io
-    from pathlib import Path
-
-    from foothold.features import feature_maps  # lazy: keeps jitted code out of import time
-
-    out = Path(out_dir)
-    maps = {k: np.asarray(v) for k, v in feature_maps(terrain.z, terrain.cell, f)._asdict().items()}
-    terrain_map(terrain, out / "terrain.png")
-    feature_map_figure(terrain, maps, f, out / "features.png")
-    runs.atomic_write_npz(out / "features.npz", compressed=True, f=np.asarray(f, np.float32),
-                          cell=terrain.cell, origin=np.asarray(terrain.origin), **maps)
-    return [str(out / name) for name in ("terrain.png", "features.png", "features.npz")]
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class TerrainShowConfig:
-    """``foothold terrain show``: pictures of one terrain file and its K1-K3 maps."""
-
-    terrain: str
-    out: str
-    f: tuple[float, float, float] = (1.0, 0.0, 0.0)  # foot movement vector, world frame
-
-
-def terrain_show(config: TerrainShowConfig) -> list[str]:
-    """Loads ``config.terrain``, records the run in ``config.out`` and writes its report there."""
-    from foothold.terrain import load_terrain
-
-    terrain = load_terrain(config.terrain)
-    runs.prepare_run(config.out, config, kind="terrain-show")
-    return terrain_report(terrain, config.out, config.f)
 
 
 def primitive_gallery(path: str | os.PathLike, *, height: float = 0.03, rotation_deg: int = 0,

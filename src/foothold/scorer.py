@@ -19,7 +19,6 @@ rather than by weak support. ``assess_local_maps`` is pure jnp, batched over any
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
 from pathlib import Path
@@ -31,8 +30,6 @@ import numpy as np
 
 from foothold import runs
 from foothold.basis import DecisionSurface, Genes, surface_values, within_bounds
-from foothold.status import STATUS
-from foothold.evolve import EvolveConfig
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
 LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)
@@ -115,7 +112,7 @@ class Scorer:
 
     surface: DecisionSurface
     config: ScorerConfig = ScorerConfig()
-    features: tuple[str, ...] = ("k1", "k2", "k3")
+    features: tuple[str, ...] = FEATURES
 
     def __post_init__(self):
         if len(self.features) != self.surface.n_features:
@@ -144,7 +141,7 @@ class Scorer:
     @property
     def feature_columns(self) -> tuple[int, ...]:
         """Columns of a (..., 3) K1..K3 array that this scorer reads."""
-        return tuple(("k1", "k2", "k3").index(name) for name in self.features)
+        return tuple(FEATURES.index(name) for name in self.features)
 
     def select(self, K123, k4, reachable=None) -> Assessment:
         """Assesses local maps: ``K123`` (..., n, n, 3) holds K1, K2, K3 (the scorer picks the
@@ -249,153 +246,3 @@ def local_maps(z, cell: float, centers_rc, f, *, size: int = LOCAL_MAP):
     K = np.stack([np.asarray(m)[:, 1:-1, 1:-1] for m in maps], axis=-1)
     k4 = np.asarray(features.k4_map((size, size), cell, (size // 2, size // 2)))
     return K, k4
-
-
-# --- runs: `foothold fit` and `foothold score` --------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class FitRunConfig:
-    data: str  # dataset run folder (foothold.dataset.load_samples)
-    features: tuple[str, ...] = ("k1", "k2", "k3")
-    evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
-    threshold_quantile: float = 0.9  # Q threshold = this quantile of the pf slippage means
-    k: float = K_DISTANCE
-
-    def __post_init__(self):
-        check_features(self.features)
-        if not isinstance(self.evolve, EvolveConfig):
-            raise ScorerFormatError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
-        if not 0 < self.threshold_quantile <= 1:
-            raise ScorerFormatError(f"threshold_quantile must be in (0, 1], got {self.threshold_quantile}")
-
-
-def samples_matrix(samples, features: tuple[str, ...]):
-    """K (N, d) of the chosen features and slippage r (N,) of the samples with status ok."""
-    missing = [name for name in (*features, "slippage", "status") if name not in samples]
-    if missing:
-        raise ScorerFormatError(f"samples lack fields {missing}")
-    ok = np.asarray(samples["status"]) == STATUS["ok"]
-    K = np.stack([np.asarray(samples[name], np.float64)[ok] for name in features], axis=1)
-    return K, np.asarray(samples["slippage"], np.float64)[ok]
-
-
-def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = True) -> Scorer:
-    """Fits a scorer on a dataset run and writes scorer.json, fit.json, pf.npz and Fig. 7."""
-    from foothold import dataset, evolve, plots
-
-    evolve_config = config.evolve
-    samples = dataset.load_samples(config.data)
-    out = runs.prepare_run(out, config, kind="fit", resume=True)
-    K, r = samples_matrix(samples, config.features)
-    pf, bounds = evolve.prepare_pf(K, r, evolve_config)
-    surface = evolve.fit_pf(pf, bounds, evolve_config, checkpoint_dir=out / "checkpoints",
-                            progress=progress)
-    surface.metadata.update(n_samples=int(len(r)), data=str(config.data))
-    threshold = float(np.quantile(pf.mean, config.threshold_quantile))
-    scorer = Scorer(surface, ScorerConfig(k=config.k, q_threshold=threshold), tuple(config.features))
-    scorer.save(out / "scorer.json")
-    runs.atomic_write_npz(out / "pf.npz", centers=pf.centers, mean=pf.mean, count=pf.count,
-                          index=pf.index, **{f"edges_{j}": e for j, e in enumerate(pf.edges)})
-    report = {"surface": surface.metadata, "q_threshold": threshold, "features": list(config.features)}
-    if "kind" in samples and "height" in samples:
-        report["primitive_ranking"] = primitive_ranking(scorer, samples)
-    runs.atomic_write_json(out / "fit.json", report)
-    plots.decision_surface_figure(surface, pf, out / "decision_surface.png")
-    return scorer
-
-
-def primitive_ranking(scorer: Scorer, samples, *, flat_k2: float = 1e-4) -> dict:
-    """Mean learned P over the ok samples of each primitive where the foot stood on the feature
-    (K2 > ``flat_k2`` m), and over flat samples (K2 <= flat_k2). The paper's result holds when
-    peaks and step edges score worse (higher P) than holes and flat cells (``holds``)."""
-    from foothold.terrain import PRIMITIVES
-
-    K, _ = samples_matrix(samples, ("k1", "k2", "k3"))
-    ok = np.asarray(samples["status"]) == STATUS["ok"]
-    kind = np.asarray(samples["kind"])[ok]
-    columns = [("k1", "k2", "k3").index(name) for name in scorer.features]
-    p = scorer.surface.predict(K[:, columns])
-    on_feature = K[:, 1] > flat_k2
-    means = {}
-    for i, name in enumerate(PRIMITIVES):
-        sel = on_feature & (kind == i)
-        if sel.any():
-            means[name] = {"mean_p": float(p[sel].mean()), "n": int(sel.sum())}
-    if (~on_feature).any():
-        means["flat"] = {"mean_p": float(p[~on_feature].mean()), "n": int((~on_feature).sum())}
-    worse, better = ("peak", "step"), ("hole", "flat")
-    present = all(name in means for name in worse + better)
-    holds = present and min(means[w]["mean_p"] for w in worse) > max(means[b]["mean_p"] for b in better)
-    return {"mean_p": means, "worse": list(worse), "better": list(better), "holds": bool(holds)}
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class ScoreRunConfig:
-    terrain: str  # .npy terrain with its .json sidecar (foothold.terrain.load_terrain)
-    scorer: str  # scorer.json
-    f: tuple[float, float, float] = (-0.04, 0.0, 0.0)  # foot movement in stance, world frame, m
-    center: tuple[float, float] | None = None  # world xy (m) of the local map; None: terrain centre
-    leg: str = "LF"  # whose workspace excludes cells (foothold.robot.reachable_mask)
-    trunk_height: float | None = None  # m above the ground at the centre; None: robot.STAND_HEIGHT
-
-    def __post_init__(self):
-        from foothold import features, robot
-
-        if self.leg not in robot.LEGS:
-            raise ScorerFormatError(f"unknown leg {self.leg!r}; expected one of {robot.LEGS}")
-        features.check_f(self.f)  # FeatureError for a zero or non-finite movement vector
-
-
-def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
-    """Q map of a whole terrain (K4 = 0) and the assessment of one leg's local map (Fig. 8)."""
-    from foothold import features, plots, robot
-    from foothold.terrain import load_terrain
-
-    scorer = Scorer.load(config.scorer)
-    terrain = load_terrain(config.terrain)
-    f = features.check_f(config.f).astype(np.float64)
-    rows, cols = terrain.z.shape
-    cx, cy = config.center if config.center is not None else terrain.center
-    center_rc = terrain.cell_of(np.array([[cx, cy]]))
-    if ((center_rc < 0) | (center_rc >= np.array(terrain.z.shape))).any():
-        raise ScorerFormatError(f"centre ({cx}, {cy}) lies off the terrain")
-    out = runs.prepare_run(out, config, kind="score")
-    full = features.feature_maps(terrain.z, terrain.cell, f)
-    K_full = np.stack([np.asarray(m) for m in full], axis=-1)
-    whole = scorer.select(K_full[None], np.zeros(terrain.z.shape))
-    runs.atomic_write_bytes(out / "q_map.npy", _npy_bytes(whole.q[0]))
-    runs.atomic_write_bytes(out / "verdict_map.npy", _npy_bytes(whole.verdict[0]))
-
-    K, k4 = local_maps(terrain.z, terrain.cell, center_rc, f[None])
-    half = LOCAL_MAP // 2
-    r_idx = np.clip(center_rc[0, 0] + np.arange(-half, half + 1), 0, rows - 1)
-    c_idx = np.clip(center_rc[0, 1] + np.arange(-half, half + 1), 0, cols - 1)
-    heights = terrain.z[np.ix_(r_idx, c_idx)]
-    # Trunk placed so that the leg's nominal foothold falls on the map centre (level, yaw 0).
-    height = robot.STAND_HEIGHT if config.trunk_height is None else float(config.trunk_height)
-    nominal = robot.nominal_footholds(height)[robot.LEGS.index(config.leg)]
-    ground = float(terrain.z[center_rc[0, 0], center_rc[0, 1]])
-    trunk = np.array([cx - nominal[0], cy - nominal[1], ground + height])
-    xs = cx + (np.arange(LOCAL_MAP) - half) * terrain.cell
-    ys = cy + (np.arange(LOCAL_MAP) - half) * terrain.cell
-    points = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None], heights), axis=-1)
-    reachable = np.asarray(robot.reachable_mask(robot.LEGS.index(config.leg), trunk, 0.0, points))
-    local = scorer.select(K, k4, reachable[None])
-    result = {
-        "center_xy": [cx, cy], "center_rc": center_rc[0].tolist(), "leg": config.leg,
-        "best_rc": local.best_rc[0].tolist(), "best_q": float(local.best_q[0]), "found": bool(local.found[0]),
-        "best_xy": [float(xs[local.best_rc[0, 1]]), float(ys[local.best_rc[0, 0]])],
-        "verdict_counts": {name: int((local.verdict[0] == code).sum()) for name, code in EXCLUSION.items()},
-        "whole_map_verdict_counts": {name: int((whole.verdict == code).sum()) for name, code in EXCLUSION.items()},
-    }
-    runs.atomic_write_json(out / "local_map.json", result)
-    plots.local_map_assessment(heights, terrain.cell, local.q[0], local.verdict[0], local.best_rc[0],
-                               out / "local_map_assessment.png")
-    return local
-
-
-def _npy_bytes(array: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.asarray(array))
-    return buf.getvalue()

@@ -1,0 +1,96 @@
+"""The ``fit`` stage (paper §4.2): a dataset run folder -> a fitted scorer run folder.
+
+Loads the samples of a sweep (``foothold.dataset.load_samples``), keeps those with status ok,
+reduces them to cell means pf and evolves the decision surface over them (``foothold.evolve``),
+and writes ``scorer.json`` (``foothold.scorer.Scorer``), ``fit.json`` (the surface's record and
+the primitive ranking check of the paper's finding), ``pf.npz`` and Fig. 7.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from foothold import evolve, runs
+from foothold.evolve import EvolveConfig
+from foothold.scorer import (
+    FEATURES, K_DISTANCE, Scorer, ScorerConfig, ScorerFormatError, check_features,
+)
+from foothold.status import STATUS
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FitRunConfig:
+    data: str  # dataset run folder (foothold.dataset.load_samples)
+    features: tuple[str, ...] = FEATURES
+    evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
+    threshold_quantile: float = 0.9  # Q threshold = this quantile of the pf slippage means
+    k: float = K_DISTANCE
+
+    def __post_init__(self):
+        check_features(self.features)
+        if not isinstance(self.evolve, EvolveConfig):
+            raise ScorerFormatError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
+        if not 0 < self.threshold_quantile <= 1:
+            raise ScorerFormatError(f"threshold_quantile must be in (0, 1], got {self.threshold_quantile}")
+
+
+def samples_matrix(samples, features: tuple[str, ...]):
+    """K (N, d) of the chosen features and slippage r (N,) of the samples with status ok."""
+    missing = [name for name in (*features, "slippage", "status") if name not in samples]
+    if missing:
+        raise ScorerFormatError(f"samples lack fields {missing}")
+    ok = np.asarray(samples["status"]) == STATUS["ok"]
+    K = np.stack([np.asarray(samples[name], np.float64)[ok] for name in features], axis=1)
+    return K, np.asarray(samples["slippage"], np.float64)[ok]
+
+
+def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = True) -> Scorer:
+    """Fits a scorer on a dataset run and writes scorer.json, fit.json, pf.npz and Fig. 7."""
+    from foothold import dataset, plots
+
+    samples = dataset.load_samples(config.data)
+    out = runs.prepare_run(out, config, kind="fit", resume=True)
+    K, r = samples_matrix(samples, config.features)
+    pf, bounds = evolve.prepare_pf(K, r, config.evolve)
+    surface = evolve.fit_pf(pf, bounds, config.evolve, checkpoint_dir=out / "checkpoints",
+                            progress=progress)
+    surface.metadata.update(n_samples=int(len(r)), data=str(config.data))
+    threshold = float(np.quantile(pf.mean, config.threshold_quantile))
+    scorer = Scorer(surface, ScorerConfig(k=config.k, q_threshold=threshold), tuple(config.features))
+    scorer.save(out / "scorer.json")
+    runs.atomic_write_npz(out / "pf.npz", centers=pf.centers, mean=pf.mean, count=pf.count,
+                          index=pf.index, **{f"edges_{j}": e for j, e in enumerate(pf.edges)})
+    report = {"surface": surface.metadata, "q_threshold": threshold, "features": list(config.features)}
+    if "kind" in samples and "height" in samples:
+        report["primitive_ranking"] = primitive_ranking(scorer, samples)
+    runs.atomic_write_json(out / "fit.json", report)
+    plots.decision_surface_figure(surface, pf, out / "decision_surface.png")
+    return scorer
+
+
+def primitive_ranking(scorer: Scorer, samples, *, flat_k2: float = 1e-4) -> dict:
+    """Mean learned P over the ok samples of each primitive where the foot stood on the feature
+    (K2 > ``flat_k2`` m), and over flat samples (K2 <= flat_k2). The paper's result holds when
+    peaks and step edges score worse (higher P) than holes and flat cells (``holds``)."""
+    from foothold.terrain import PRIMITIVES
+
+    K, _ = samples_matrix(samples, FEATURES)
+    ok = np.asarray(samples["status"]) == STATUS["ok"]
+    kind = np.asarray(samples["kind"])[ok]
+    columns = list(scorer.feature_columns)
+    p = scorer.surface.predict(K[:, columns])
+    on_feature = K[:, 1] > flat_k2
+    means = {}
+    for i, name in enumerate(PRIMITIVES):
+        sel = on_feature & (kind == i)
+        if sel.any():
+            means[name] = {"mean_p": float(p[sel].mean()), "n": int(sel.sum())}
+    if (~on_feature).any():
+        means["flat"] = {"mean_p": float(p[~on_feature].mean()), "n": int((~on_feature).sum())}
+    worse, better = ("peak", "step"), ("hole", "flat")
+    present = all(name in means for name in worse + better)
+    holds = present and min(means[w]["mean_p"] for w in worse) > max(means[b]["mean_p"] for b in better)
+    return {"mean_p": means, "worse": list(worse), "better": list(better), "holds": bool(holds)}

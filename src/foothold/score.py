@@ -1,0 +1,87 @@
+"""The ``score`` stage (paper §4.3, eq. (14), Fig. 8): a terrain and a fitted scorer -> Q maps.
+
+Writes the Q map and the verdicts of the whole terrain (K4 = 0: every cell judged as a nominal
+foothold) and the assessment of one leg's 15 x 15 local map around a centre, with its figure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+
+import numpy as np
+
+from foothold import runs
+from foothold.scorer import EXCLUSION, LOCAL_MAP, Assessment, Scorer, ScorerFormatError, local_maps
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ScoreRunConfig:
+    terrain: str  # .npy terrain with its .json sidecar (foothold.terrain.load_terrain)
+    scorer: str  # scorer.json
+    f: tuple[float, float, float] = (-0.04, 0.0, 0.0)  # foot movement in stance, world frame, m
+    center: tuple[float, float] | None = None  # world xy (m) of the local map; None: terrain centre
+    leg: str = "LF"  # whose workspace excludes cells (foothold.robot.reachable_mask)
+    trunk_height: float | None = None  # m above the ground at the centre; None: robot.STAND_HEIGHT
+
+    def __post_init__(self):
+        from foothold import features, robot
+
+        if self.leg not in robot.LEGS:
+            raise ScorerFormatError(f"unknown leg {self.leg!r}; expected one of {robot.LEGS}")
+        features.check_f(self.f)  # FeatureError for a zero or non-finite movement vector
+
+
+def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
+    """Q map of a whole terrain (K4 = 0) and the assessment of one leg's local map (Fig. 8)."""
+    from foothold import features, plots, robot
+    from foothold.terrain import load_terrain
+
+    scorer = Scorer.load(config.scorer)
+    terrain = load_terrain(config.terrain)
+    f = features.check_f(config.f).astype(np.float64)
+    rows, cols = terrain.z.shape
+    cx, cy = config.center if config.center is not None else terrain.center
+    center_rc = terrain.cell_of(np.array([[cx, cy]]))
+    if ((center_rc < 0) | (center_rc >= np.array(terrain.z.shape))).any():
+        raise ScorerFormatError(f"centre ({cx}, {cy}) lies off the terrain")
+    out = runs.prepare_run(out, config, kind="score")
+    full = features.feature_maps(terrain.z, terrain.cell, f)
+    K_full = np.stack([np.asarray(m) for m in full], axis=-1)
+    whole = scorer.select(K_full[None], np.zeros(terrain.z.shape))
+    runs.atomic_write_bytes(out / "q_map.npy", _npy_bytes(whole.q[0]))
+    runs.atomic_write_bytes(out / "verdict_map.npy", _npy_bytes(whole.verdict[0]))
+
+    K, k4 = local_maps(terrain.z, terrain.cell, center_rc, f[None])
+    half = LOCAL_MAP // 2
+    r_idx = np.clip(center_rc[0, 0] + np.arange(-half, half + 1), 0, rows - 1)
+    c_idx = np.clip(center_rc[0, 1] + np.arange(-half, half + 1), 0, cols - 1)
+    heights = terrain.z[np.ix_(r_idx, c_idx)]
+    # Trunk placed so that the leg's nominal foothold falls on the map centre (level, yaw 0).
+    height = robot.STAND_HEIGHT if config.trunk_height is None else float(config.trunk_height)
+    nominal = robot.nominal_footholds(height)[robot.LEGS.index(config.leg)]
+    ground = float(terrain.z[center_rc[0, 0], center_rc[0, 1]])
+    trunk = np.array([cx - nominal[0], cy - nominal[1], ground + height])
+    xs = cx + (np.arange(LOCAL_MAP) - half) * terrain.cell
+    ys = cy + (np.arange(LOCAL_MAP) - half) * terrain.cell
+    points = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None], heights), axis=-1)
+    reachable = np.asarray(robot.reachable_mask(robot.LEGS.index(config.leg), trunk, 0.0, points))
+    local = scorer.select(K, k4, reachable[None])
+    result = {
+        "center_xy": [cx, cy], "center_rc": center_rc[0].tolist(), "leg": config.leg,
+        "best_rc": local.best_rc[0].tolist(), "best_q": float(local.best_q[0]), "found": bool(local.found[0]),
+        "best_xy": [float(xs[local.best_rc[0, 1]]), float(ys[local.best_rc[0, 0]])],
+        "verdict_counts": {name: int((local.verdict[0] == code).sum()) for name, code in EXCLUSION.items()},
+        "whole_map_verdict_counts": {name: int((whole.verdict == code).sum()) for name, code in EXCLUSION.items()},
+    }
+    runs.atomic_write_json(out / "local_map.json", result)
+    plots.local_map_assessment(heights, terrain.cell, local.q[0], local.verdict[0], local.best_rc[0],
+                               out / "local_map_assessment.png")
+    return local
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array))
+    return buf.getvalue()
