@@ -20,12 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_trials import device_name, make_batch, override_text, parse_overrides  # noqa: E402
+from _common import device_name, make_batch, override_text, parse_overrides  # noqa: E402
 
 from foothold import mjx_collision, sim, trials  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402

@@ -27,58 +27,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from _common import device_name, make_batch, override_text, parse_overrides  # noqa: E402
+
 from foothold import sim, trials  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
 from foothold.status import STATUS  # noqa: E402
-from foothold.terrain import primitive_grid  # noqa: E402
-
-
-def make_batch(n: int, seed: int = 0) -> trials.TrialBatch:
-    rng = np.random.default_rng(seed)
-    grid = primitive_grid()
-    variants = [grid[i % len(grid)] for i in range(n)]
-    angle = np.radians(45.0 * rng.integers(0, 8, n))
-    return trials.primitive_batch(variants, rng.uniform(-0.02, 0.02, (n, 6, 2)),
-                                  np.stack([np.cos(angle), np.sin(angle)], axis=1))
-
-
-def device_name(backend: str) -> str:
-    if backend == "c":
-        import platform
-
-        return f"cpu-{platform.machine()}-{__import__('os').cpu_count()}cores"
-    import jax
-
-    d = jax.devices()[0]
-    return f"{d.platform}-{getattr(d, 'device_kind', '')}"
-
-
-def parse_overrides(text: str) -> dict:
-    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float), named by the
-    fields of TrialConfig or of its physics SimConfig (``TrialConfig.with_overrides``).
-
-    Raises argparse.ArgumentTypeError, naming the item, for an item that is not NAME=VALUE, a
-    name TrialConfig does not have, or a value it rejects, so a script fails before any work."""
-    out = {}
-    for item in filter(None, text.split(",")):
-        name, eq, value = item.partition("=")
-        if not (name and eq and value):
-            raise argparse.ArgumentTypeError(f"override {item!r} is not NAME=VALUE")
-        try:
-            out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
-        except ValueError:
-            out[name] = value  # a word, e.g. mjx_collider=surface
-    try:
-        trials.TrialConfig().with_overrides(**out)
-    except ValueError as err:  # unknown names (TrialError), TrialConfig's and SimConfig's checks
-        raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
-    return out
-
-
-def override_text(text: str) -> str:
-    """argparse type of a --set/--variant string: checked by parse_overrides, kept as text."""
-    parse_overrides(text)
-    return text
 
 
 def bench(backend: str, n_trials: int, overrides: dict | None = None, end_to_end: bool = True) -> dict:

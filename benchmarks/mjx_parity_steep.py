@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from bench_trials import override_text, parse_overrides  # noqa: E402
+from _common import override_text, parse_overrides  # noqa: E402
 
 from foothold import trials  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402

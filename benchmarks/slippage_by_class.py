@@ -1,7 +1,7 @@
 """Slippage / |f| by terrain class over a whole sweep dataset (issue 3 criterion (b), paper Fig. 7).
 
 Classes come from each sample's foothold features, as in benchmarks/trial_acceptance.py
-(`classify`): flat, hole, deep depression (K1 <= -8 r / 2), slope into / away from f, peak/edge;
+(`_common.classify`): flat, hole, deep depression (K1 <= -8 r / 2), slope into / away from f, peak/edge;
 "unsplit" repeats the table with deep depressions counted as holes. Only samples with status ok.
 
     PYTHONPATH=src python benchmarks/slippage_by_class.py --data runs/paper_c
@@ -20,9 +20,8 @@ from types import SimpleNamespace
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from trial_acceptance import classify  # noqa: E402
+from _common import classify  # noqa: E402
 
 from foothold import dataset  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402

@@ -20,50 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from bench_trials import override_text, parse_overrides  # noqa: E402
+from _common import classify, override_text, parse_overrides, sweep_sample  # noqa: E402
 
-from foothold import robot, trials  # noqa: E402
+from foothold import trials  # noqa: E402
 from foothold.runs import atomic_write_json  # noqa: E402
 from foothold.status import STATUS  # noqa: E402
-from foothold.terrain import primitive_grid  # noqa: E402
-
-
-def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
-    """Every primitive variant in turn (cycled), random offsets in a +-offset square, random
-    directions in 45 deg steps."""
-    rng = np.random.default_rng(seed)
-    grid = primitive_grid()
-    variants = [grid[i % len(grid)] for i in rng.permutation(max(n_trials, len(grid)))[:n_trials]]
-    offsets = rng.uniform(-offset, offset, (n_trials, 6, 2))
-    angle = np.radians(45.0 * rng.integers(0, 8, n_trials))
-    directions = np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    return variants, trials.primitive_batch(variants, offsets, directions)
-
-
-# A cell whose 8 neighbours stand on average more than half a foot radius above it
-# (K1 <= -8 r / 2 = -32 mm): the paper's "deep depressions", which it finds "not good for foot
-# support", apart from the holes it finds best (Fig. 7 and its discussion). Fixed from the foot's
-# size, not fitted; the split was made after seeing that the deepest quartile of the K1 < -2 mm
-# class (mostly step bases, where the 8 mm sphere perches on the edge above a 5 mm cell) carried
-# that class's tail (docs/design/physics.md §5).
-DEEP_K1 = -8 * robot.FOOT_RADIUS / 2
-
-
-def classify(variants, result, *, split_deep: bool = True):
-    """Terrain class of each foot from its foothold features: 'flat' (K2 < 1 mm), 'hole'
-    (K1 < -2 mm; 'deep depression' for K1 <= DEEP_K1 when ``split_deep``), 'peak/edge'
-    (K1 > 2 mm), 'slope away' / 'slope into' (K1 ~ 0, K2 > 1 mm, K3 below / above pi/2)."""
-    k1, k2, k3 = (result.features[..., i] for i in range(3))
-    cls = np.full(k1.shape, "slope into", dtype=object)
-    cls[k3 < np.pi / 2 - 0.05] = "slope away"
-    cls[k1 > 0.002] = "peak/edge"
-    cls[k1 < -0.002] = "hole"
-    if split_deep:
-        cls[k1 <= DEEP_K1] = "deep depression"
-    cls[k2 < 0.001] = "flat"
-    return cls
 
 
 def main(argv=None):

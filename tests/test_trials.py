@@ -138,12 +138,11 @@ def test_primitive_batch_places_six_copies():
 # --- physics acceptance (slow) -------------------------------------------------------------
 
 @pytest.mark.slow
-def test_creep_is_small_against_the_spread_of_slippage():
+def test_creep_is_small_against_the_spread_of_slippage(bench_common):
     """(a) no-motion creep median x 5 <= p90 - p10 of slip under motion, (b) peaks/edges and
     slopes facing away from f slip more than holes and flat cells, with deep depressions apart
     from holes (benchmarks/trial_acceptance.py reports the full numbers)."""
-    classify, sweep_sample = _acceptance_helpers()
-    variants, batch = sweep_sample(140, seed=1)
+    variants, batch = bench_common.sweep_sample(140, seed=1)
     config = trials.TrialConfig(backend="c")
     moving = trials.run_trials(batch, config)
     still = trials.run_trials(batch, dataclasses.replace(config, step_length=0.0))
@@ -152,21 +151,20 @@ def test_creep_is_small_against_the_spread_of_slippage():
     creep_mm = np.linalg.norm(still.p_end - still.p_start, axis=-1)[ok] * 1e3
     p10, p90 = np.percentile(slip_mm, [10, 90])
     assert p90 - p10 >= 5 * np.median(creep_mm)
-    cls = classify(variants, moving)
+    cls = bench_common.classify(variants, moving)
     p90_of = {c: np.percentile(moving.slippage[(cls == c) & ok], 90)
               for c in ("flat", "hole", "slope away", "peak/edge")}
     assert min(p90_of["peak/edge"], p90_of["slope away"]) > p90_of["hole"] > p90_of["flat"]
 
 
 @pytest.mark.slow
-def test_mjx_agrees_with_mujoco_c():
+def test_mjx_agrees_with_mujoco_c(bench_common):
     """(c) over the whole 280-trial acceptance sample (every primitive variant once, 0-4 cm):
     rank agreement of per-foot slippage, and no MJX world falls where MuJoCo C's stands (with
     foothold.mjx_collision; stock MJX 3.17 felled 29 of these worlds on steep cells)."""
     from scipy.stats import spearmanr
 
-    sweep_sample = _acceptance_helpers()[1]
-    _, batch = sweep_sample(280)
+    _, batch = bench_common.sweep_sample(280)
     c = trials.run_trials(batch, trials.TrialConfig(backend="c"))
     mjx = trials.run_trials(batch, trials.TrialConfig(backend="mjx"))
     fell = trials.STATUS["fell"]
@@ -178,51 +176,11 @@ def test_mjx_agrees_with_mujoco_c():
     assert np.median(np.abs(a - b)) <= PARITY_MEDIAN_DIFF_MAX * np.median(a)
 
 
-def _benchmarks_on_path():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-
-def _acceptance_helpers():
-    _benchmarks_on_path()
-    from trial_acceptance import classify, sweep_sample
-
-    return classify, sweep_sample
-
-
-def test_benchmark_overrides_are_checked_before_any_work():
-    """--set / --variant of the trial benchmarks: TrialConfig fields as numbers or words; a
-    malformed item, an unknown field or a value TrialConfig rejects stops argument parsing."""
-    import argparse
-
-    _benchmarks_on_path()
-    from bench_trials import main, parse_overrides
-
-    assert parse_overrides("joint_limits=0,tolerance=1e-6,mjx_collider=surface,") == dict(
-        joint_limits=0, tolerance=1e-6, mjx_collider="surface")
-    assert parse_overrides("") == {}
-    for text, message in [("joint_limits", "not NAME=VALUE"), ("iterations=", "not NAME=VALUE"),
-                          ("foo=1", "no field"), ("mjx_contacts=3", "must be 2 or 4"),
-                          ("step_length=0.5", "step_length must be in")]:
-        with pytest.raises(argparse.ArgumentTypeError, match=message):
-            parse_overrides(text)
-    with pytest.raises(SystemExit):  # argparse's usage error, before any model is built
-        main(["--backend", "c", "--set", "foo=1"])
-    import bench_step_parts
-
-    with pytest.raises(SystemExit):
-        bench_step_parts.main(["--set", "foo=1"])
-
-
 @pytest.mark.parametrize("overrides", [{}, dict(mjx_contacts=4, mjx_collider="prisms")])
-def test_benchmark_physics_pass_uses_the_config_contact_settings(monkeypatch, overrides):
-    """bench_trials' timed physics pass rolls out with the same MJX contact settings as
-    run_trials (the TrialConfig defaults, or the --set overrides), not sim's generic ones."""
-    _benchmarks_on_path()
-    import bench_trials
-
+def test_rollout_uses_the_config_contact_settings(monkeypatch, overrides, bench_common):
+    """The physics pass that the benchmarks time (trials.rollout) rolls out with the same MJX
+    contact settings as run_trials (the TrialConfig defaults, or the overrides), not sim's
+    generic ones."""
     seen = []
     real = sim.simulate
 
@@ -231,8 +189,11 @@ def test_benchmark_physics_pass_uses_the_config_contact_settings(monkeypatch, ov
         return real(*args, **kwargs)
 
     monkeypatch.setattr(sim, "simulate", spy)
-    bench_trials.bench("c", 2, overrides, end_to_end=False)
-    config = trials.TrialConfig().with_overrides(**overrides)
+    config = trials.TrialConfig(backend="c").with_overrides(**overrides)
+    batch = trials.validate_batch(bench_common.make_batch(2))
+    plan = trials.plan_trials(batch, config)
+    model = trials.world_model(config)
+    trials.rollout(model, sim.hfield_batch(batch.heights), plan, config, np.zeros((2, model.nv)))
     assert seen and set(seen) == {(config.sim.mjx_contacts, config.sim.mjx_collider)}
 
 

@@ -1,0 +1,103 @@
+"""Helpers shared by the benchmark scripts (tested in tests/test_benchmarks_common.py).
+
+Primitive trial batches (``make_batch``, ``sweep_sample``), the device name in result file names,
+``--set NAME=VALUE,...`` trial-config overrides, and the terrain class of a foot sample. The
+scripts run from a checkout without installing the package: each puts ``src`` on ``sys.path``
+before importing this module, which sits beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+
+import numpy as np
+
+from foothold import robot, trials
+from foothold.terrain import primitive_grid
+
+
+def make_batch(n: int, seed: int = 0) -> trials.TrialBatch:
+    """``n`` trials over the primitive grid in order (cycled), seeded offsets within +-2 cm and
+    directions in 45 deg steps: the batch the throughput benchmarks time."""
+    rng = np.random.default_rng(seed)
+    grid = primitive_grid()
+    variants = [grid[i % len(grid)] for i in range(n)]
+    angle = np.radians(45.0 * rng.integers(0, 8, n))
+    return trials.primitive_batch(variants, rng.uniform(-0.02, 0.02, (n, 6, 2)),
+                                  np.stack([np.cos(angle), np.sin(angle)], axis=1))
+
+
+def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
+    """Every primitive variant in turn (cycled), random offsets in a +-offset square, random
+    directions in 45 deg steps."""
+    rng = np.random.default_rng(seed)
+    grid = primitive_grid()
+    variants = [grid[i % len(grid)] for i in rng.permutation(max(n_trials, len(grid)))[:n_trials]]
+    offsets = rng.uniform(-offset, offset, (n_trials, 6, 2))
+    angle = np.radians(45.0 * rng.integers(0, 8, n_trials))
+    directions = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    return variants, trials.primitive_batch(variants, offsets, directions)
+
+
+def device_name(backend: str) -> str:
+    """What a result file name says about the machine: the CPU for MuJoCo C, JAX's device else."""
+    if backend == "c":
+        return f"cpu-{platform.machine()}-{os.cpu_count()}cores"
+    import jax
+
+    d = jax.devices()[0]
+    return f"{d.platform}-{getattr(d, 'device_kind', '')}"
+
+
+def parse_overrides(text: str) -> dict:
+    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float), named by the
+    fields of TrialConfig or of its physics SimConfig (``TrialConfig.with_overrides``).
+
+    Raises argparse.ArgumentTypeError, naming the item, for an item that is not NAME=VALUE, a
+    name TrialConfig does not have, or a value it rejects, so a script fails before any work."""
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, eq, value = item.partition("=")
+        if not (name and eq and value):
+            raise argparse.ArgumentTypeError(f"override {item!r} is not NAME=VALUE")
+        try:
+            out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
+        except ValueError:
+            out[name] = value  # a word, e.g. mjx_collider=surface
+    try:
+        trials.TrialConfig().with_overrides(**out)
+    except ValueError as err:  # unknown names (TrialError), TrialConfig's and SimConfig's checks
+        raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
+    return out
+
+
+def override_text(text: str) -> str:
+    """argparse type of a --set/--variant string: checked by parse_overrides, kept as text."""
+    parse_overrides(text)
+    return text
+
+
+# A cell whose 8 neighbours stand on average more than half a foot radius above it
+# (K1 <= -8 r / 2 = -32 mm): the paper's "deep depressions", which it finds "not good for foot
+# support", apart from the holes it finds best (Fig. 7 and its discussion). Fixed from the foot's
+# size, not fitted; the split was made after seeing that the deepest quartile of the K1 < -2 mm
+# class (mostly step bases, where the 8 mm sphere perches on the edge above a 5 mm cell) carried
+# that class's tail (docs/design/physics.md §5).
+DEEP_K1 = -8 * robot.FOOT_RADIUS / 2
+
+
+def classify(variants, result, *, split_deep: bool = True):
+    """Terrain class of each foot from its foothold features: 'flat' (K2 < 1 mm), 'hole'
+    (K1 < -2 mm; 'deep depression' for K1 <= DEEP_K1 when ``split_deep``), 'peak/edge'
+    (K1 > 2 mm), 'slope away' / 'slope into' (K1 ~ 0, K2 > 1 mm, K3 below / above pi/2)."""
+    k1, k2, k3 = (result.features[..., i] for i in range(3))
+    cls = np.full(k1.shape, "slope into", dtype=object)
+    cls[k3 < np.pi / 2 - 0.05] = "slope away"
+    cls[k1 > 0.002] = "peak/edge"
+    cls[k1 < -0.002] = "hole"
+    if split_deep:
+        cls[k1 <= DEEP_K1] = "deep depression"
+    cls[k2 < 0.001] = "flat"
+    return cls

@@ -1,0 +1,63 @@
+"""benchmarks/_common.py: the helpers the benchmark scripts share (loaded by the bench_common
+fixture from its file), and the scripts' refusal of a bad --set before any work."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from foothold import trials
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def test_benchmark_overrides_are_checked_before_any_work(bench_common, tmp_path):
+    """--set / --variant of the trial benchmarks: TrialConfig fields (or its SimConfig's) as
+    numbers or words; a malformed item, an unknown field or a value TrialConfig rejects stops
+    argument parsing, in the scripts too, before any model is built or any file written."""
+    parse_overrides = bench_common.parse_overrides
+    assert parse_overrides("joint_limits=0,tolerance=1e-6,mjx_collider=surface,") == dict(
+        joint_limits=0, tolerance=1e-6, mjx_collider="surface")
+    assert parse_overrides("") == {}
+    for text, message in [("joint_limits", "not NAME=VALUE"), ("iterations=", "not NAME=VALUE"),
+                          ("foo=1", "no field"), ("mjx_contacts=3", "must be 2 or 4"),
+                          ("step_length=0.5", "step_length must be in")]:
+        with pytest.raises(argparse.ArgumentTypeError, match=message):
+            parse_overrides(text)
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--set", type=bench_common.override_text)
+    assert parser.parse_args(["--set", "mjx_contacts=4"]).set == "mjx_contacts=4"
+    with pytest.raises(SystemExit):  # argparse's usage error
+        parser.parse_args(["--set", "foo=1"])
+    for script, args in (("bench_trials.py", ["--backend", "c"]), ("bench_step_parts.py", [])):
+        run = subprocess.run([sys.executable, str(BENCHMARKS / script), *args, "--set", "foo=1",
+                              "--out-dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 2 and "no field" in run.stderr, (script, run.stderr[-500:])
+    assert not any(tmp_path.iterdir())
+
+
+def test_batches_are_seeded_primitive_trials(bench_common):
+    """make_batch and sweep_sample: valid trial batches, the same for the same seed."""
+    a, b = bench_common.make_batch(9, seed=3), bench_common.make_batch(9, seed=3)
+    for batch in (a, bench_common.sweep_sample(9, seed=3)[1]):
+        checked = trials.validate_batch(batch)
+        assert checked.heights.shape == (9, *trials.WORLD_SHAPE)
+    np.testing.assert_array_equal(a.footholds, b.footholds)
+    variants, _ = bench_common.sweep_sample(280)
+    assert len(set(variants)) == 280  # every primitive variant once
+
+
+def test_classify_by_features(bench_common):
+    """Terrain classes from K1..K3: flat, hole, deep depression, peak/edge, slopes."""
+    K = np.array([[0.0, 0.0, 1.57], [-0.01, 0.02, 1.6], [-0.04, 0.05, 1.6], [0.01, 0.02, 1.6],
+                  [0.0, 0.01, 1.2], [0.0, 0.01, 2.0]])
+    result = trials.TrialResult(*(None,) * 4, features=K[None], status=None, steps_simulated=0)
+    assert bench_common.classify(None, result).tolist() == [[
+        "flat", "hole", "deep depression", "peak/edge", "slope away", "slope into"]]
+    assert bench_common.classify(None, result, split_deep=False)[0, 2] == "hole"
+    assert bench_common.device_name("c").startswith("cpu-")
