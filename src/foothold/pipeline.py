@@ -57,7 +57,7 @@ class PipelineConfig:
 def presets() -> dict[str, PipelineConfig]:
     """The named pipeline configs (`foothold run --preset NAME`)."""
     return {
-        # A couple of minutes on a 2-core CPU: 32 trials, a small EA.
+        # 32 trials and a small EA: its time on a 2-core CPU is in the README.
         "quick": PipelineConfig(
             sweep="quick",
             evolve=EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6),
