@@ -8,7 +8,6 @@ Each command group has an ``_add_<group>(subparsers)`` that registers its parser
 from __future__ import annotations
 
 import argparse
-import functools
 import sys
 from typing import Callable, Sequence
 
@@ -47,6 +46,18 @@ class _Default:
         return self.sep.join(str(v) for v in value) if isinstance(value, tuple) else str(value)
 
 
+def _config_flags(parser: argparse.ArgumentParser, owner: str):
+    """``add(flag, help, **kwargs)``: adds a flag whose default is the field of ``owner`` named
+    like the flag (``--min-count`` -> ``min_count``, or ``dest=``), with the default in its help;
+    ``sep`` and ``text`` go to :class:`_Default`."""
+    def add(flag: str, help: str, *, sep: str = ",", text: str | None = None, **kwargs) -> None:
+        kwargs.setdefault("dest", flag.lstrip("-").replace("-", "_"))
+        parser.add_argument(flag, default=_Default(owner, kwargs["dest"], sep=sep, text=text),
+                            help=f"{help} (default %(default)s)", **kwargs)
+
+    return add
+
+
 def _given(args: argparse.Namespace, *names: str) -> dict:
     """The flags among ``names`` that the command line set (tuples for list values)."""
     given = {}
@@ -79,39 +90,29 @@ def _add_terrain(sub: argparse._SubParsersAction) -> None:
     actions = parser.add_subparsers(dest="action", metavar="ACTION")
     actions.required = True
     make = actions.add_parser("make", help="write a terrain as PATH.npy + PATH.json sidecar")
-    make_default = functools.partial(_Default, "foothold.terrain:TerrainMakeConfig")
-    make.add_argument("--kind", choices=("rough", "primitive"), default=make_default("kind"),
-                      help="rough: the paper's §5 mock-up; primitive: one ground primitive patch "
-                           "(default %(default)s)")
+    flag = _config_flags(make, "foothold.terrain:TerrainMakeConfig")
+    flag("--kind", "rough: the paper's §5 mock-up; primitive: one ground primitive patch",
+         choices=("rough", "primitive"))
     make.add_argument("--out", required=True, help="output PATH.npy (sidecar PATH.json beside it)")
-    make.add_argument("--seed", type=int, default=make_default("seed"),
-                      help="rough: generator seed (default %(default)s)")
-    make.add_argument("--size", type=float, nargs=2, default=make_default("size", sep=" "),
-                      metavar=("X", "Y"), help="rough: extent in metres (default %(default)s)")
-    make.add_argument("--cell", type=float, default=make_default("cell"),
-                      help="grid cell in metres (default %(default)s)")
-    make.add_argument("--primitive", choices=TERRAIN_PRIMITIVES, default=make_default("primitive"),
-                      help="primitive: its kind (default %(default)s)")
-    make.add_argument("--height", type=float, default=make_default("height"),
-                      help="primitive: height in metres, 0-0.04 (default %(default)s)")
-    make.add_argument("--rotation", type=float, default=make_default("rotation"),
-                      help="primitive: rotation in degrees, a multiple of 45, counter-clockwise "
-                           "(default %(default)s)")
+    flag("--seed", "rough: generator seed", type=int)
+    flag("--size", "rough: extent in metres", type=float, nargs=2, metavar=("X", "Y"), sep=" ")
+    flag("--cell", "grid cell in metres", type=float)
+    flag("--primitive", "primitive: its kind", choices=TERRAIN_PRIMITIVES)
+    flag("--height", "primitive: height in metres, 0-0.04", type=float)
+    flag("--rotation", "primitive: rotation in degrees, a multiple of 45, counter-clockwise", type=float)
     make.set_defaults(func=_cmd_terrain_make)
     show = actions.add_parser("show", help="PNGs of a terrain and its K1-K3 feature maps")
     show.add_argument("--terrain", required=True, help="terrain PATH.npy (with its .json)")
     show.add_argument("--out", required=True, help="output folder (a run folder)")
-    show.add_argument("--f", type=float, nargs=3, metavar=("FX", "FY", "FZ"),
-                      default=_Default("foothold.terrain_report:TerrainShowConfig", "f", sep=" "),
-                      help="foot movement vector for K3, world frame (default %(default)s)")
+    _config_flags(show, "foothold.terrain_report:TerrainShowConfig")(
+        "--f", "foot movement vector for K3, world frame", type=float, nargs=3,
+        metavar=("FX", "FY", "FZ"), sep=" ")
     show.set_defaults(func=_cmd_terrain_show)
     gallery = actions.add_parser("gallery", help="one PNG of the seven ground primitives")
     gallery.add_argument("--out", required=True, help="output PATH.png")
-    gallery_default = functools.partial(_Default, "foothold.plots:primitive_gallery")
-    gallery.add_argument("--height", type=float, default=gallery_default("height"),
-                         help="metres (default %(default)s)")
-    gallery.add_argument("--rotation", type=int, dest="rotation_deg", default=gallery_default("rotation_deg"),
-                         help="degrees, multiple of 45 (default %(default)s)")
+    flag = _config_flags(gallery, "foothold.plots:primitive_gallery")
+    flag("--height", "metres", type=float)
+    flag("--rotation", "degrees, multiple of 45", type=int, dest="rotation_deg", metavar="ROTATION")
     gallery.set_defaults(func=_cmd_terrain_gallery)
 
 
@@ -160,9 +161,8 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     prim.add_argument("--preset", choices=COLLECT_PRESETS, default="quick")
     prim.add_argument("--out", required=True, help="run folder, e.g. runs/sweep_paper")
     prim.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
-    prim.add_argument("--backend", choices=BACKENDS,
-                      default=_Default("foothold.collect:collect_primitives", "backend"),
-                      help="auto: MJX on a GPU, MuJoCo C otherwise (default %(default)s)")
+    _config_flags(prim, "foothold.collect:collect_primitives")(
+        "--backend", "auto: MJX on a GPU, MuJoCo C otherwise", choices=BACKENDS)
     prim.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     prim.add_argument("--max-shards", type=int, default=None,
                       help="compute at most this many new shards, then stop (resumable)")
@@ -204,35 +204,24 @@ def _names(text: str) -> tuple[str, ...]:
 @_group
 def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     fit = sub.add_parser("fit", help="learn the decision surface from a dataset (paper §4.2)")
-    run_default = functools.partial(_Default, "foothold.fit:FitRunConfig")
-    ea_default = functools.partial(_Default, "foothold.evolve:EvolveConfig")
+    run_flag = _config_flags(fit, "foothold.fit:FitRunConfig")
+    ea_flag = _config_flags(fit, "foothold.evolve:EvolveConfig")
     fit.add_argument("--data", required=True, help="dataset run folder, e.g. runs/sweep_paper")
     fit.add_argument("--out", required=True, help="fit run folder, e.g. runs/fit_paper")
-    fit.add_argument("--features", type=_names, default=run_default("features"),
-                     help="e.g. k1,k2 or k1,k2,k3 (default %(default)s)")
-    fit.add_argument("--strategy", choices=FIT_STRATEGIES, default=ea_default("strategy"),
-                     help="EA strategy (default %(default)s)")
-    fit.add_argument("--population", type=int, default=ea_default("population"),
-                     help="genomes per generation (default %(default)s)")
-    fit.add_argument("--generations", type=int, default=ea_default("generations"),
-                     help="(default %(default)s)")
-    fit.add_argument("--genes", type=_ints, dest="n_genes", default=ea_default("n_genes"),
-                     help="candidate m, e.g. 4,8,12 (default %(default)s)")
-    fit.add_argument("--selection", choices=("heldout", "aic"), default=ea_default("selection"),
-                     help="how m is chosen (default %(default)s)")
-    fit.add_argument("--cell-weights", choices=("uniform", "count", "sqrt_count"),
-                     default=ea_default("cell_weights"),
-                     help="pf point weights in the fit (uniform: the paper; default %(default)s)")
-    fit.add_argument("--bins", type=int, default=ea_default("bins"),
-                     help="cell-means grid bins per feature (default %(default)s)")
-    fit.add_argument("--min-count", type=int, default=ea_default("min_count"),
-                     help="samples needed per pf cell (default %(default)s)")
-    fit.add_argument("--refine-steps", type=int, default=ea_default("refine_steps"),
-                     help="optax steps, 0: no refinement (default %(default)s)")
-    fit.add_argument("--threshold-quantile", type=float, default=run_default("threshold_quantile"),
-                     help="Q threshold (weak footholds) = this quantile of the pf slippage "
-                          "(default %(default)s)")
-    fit.add_argument("--seed", type=int, default=ea_default("seed"), help="(default %(default)s)")
+    run_flag("--features", "e.g. k1,k2 or k1,k2,k3", type=_names)
+    ea_flag("--strategy", "EA strategy", choices=FIT_STRATEGIES)
+    ea_flag("--population", "genomes per generation", type=int)
+    ea_flag("--generations", "generations, rounded up to whole chunks", type=int)
+    ea_flag("--genes", "candidate m, e.g. 4,8,12", type=_ints, dest="n_genes", metavar="GENES")
+    ea_flag("--selection", "how m is chosen", choices=("heldout", "aic"))
+    ea_flag("--cell-weights", "pf point weights in the fit (uniform: the paper)",
+            choices=("uniform", "count", "sqrt_count"))
+    ea_flag("--bins", "cell-means grid bins per feature", type=int)
+    ea_flag("--min-count", "samples needed per pf cell", type=int)
+    ea_flag("--refine-steps", "optax steps, 0: no refinement", type=int)
+    run_flag("--threshold-quantile", "Q threshold (weak footholds) = this quantile of the pf slippage",
+             type=float)
+    ea_flag("--seed", "seed of the EA and the held-out split", type=int)
     fit.add_argument("--no-progress", action="store_true", help="no progress bar")
     fit.set_defaults(func=_cmd_fit)
 
@@ -240,13 +229,10 @@ def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     score.add_argument("--terrain", required=True, help="terrain .npy (with its .json sidecar)")
     score.add_argument("--scorer", required=True, help="scorer.json written by `foothold fit`")
     score.add_argument("--out", required=True, help="output folder")
-    score_default = functools.partial(_Default, "foothold.score:ScoreRunConfig")
-    score.add_argument("--f", type=_floats, default=score_default("f"),
-                       help="foot movement in stance fx,fy,fz (world frame, m; default %(default)s)")
-    score.add_argument("--center", type=_floats, default=score_default("center", text="the terrain's centre"),
-                       help="local map centre x,y (m; default %(default)s)")
-    score.add_argument("--leg", default=score_default("leg"),
-                       help="leg whose workspace excludes cells (default %(default)s)")
+    flag = _config_flags(score, "foothold.score:ScoreRunConfig")
+    flag("--f", "foot movement in stance fx,fy,fz (world frame, m)", type=_floats)
+    flag("--center", "local map centre x,y (m)", type=_floats, text="the terrain's centre")
+    flag("--leg", "leg whose workspace excludes cells")
     score.set_defaults(func=_cmd_score)
 
 
@@ -285,17 +271,16 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         description="Terrain K1-K3 maps -> primitive stance-trial sweep -> EA fit of the decision "
                     "surface -> foothold scoring of the rough terrain; one run folder per stage "
                     "under --out and a summary.json.")
-    preset_default = functools.partial(_Default, "foothold.pipeline:PipelineConfig", text="the preset's")
+    flag = _config_flags(parser, "foothold.pipeline:PipelineConfig")
     parser.add_argument("--preset", choices=PIPELINE_PRESETS, default="quick",
                         help="quick: 32 trials and a small EA (README: its time on a 2-core CPU); "
                              "paper: 5,600 trials; gpu: 35,840 trials (default quick)")
     parser.add_argument("--out", default="runs/quick", help="run folder (default runs/quick)")
-    parser.add_argument("--backend", choices=BACKENDS, default=preset_default("backend"),
-                        help="trial backend: auto = MuJoCo C on CPU, MJX on a GPU (default %(default)s)")
-    parser.add_argument("--features", type=_names, default=preset_default("features"),
-                        help="features of the decision surface: k1,k2 or k1,k2,k3 (default %(default)s)")
-    parser.add_argument("--terrain", default=preset_default("terrain", text="the checked-in mock-up"),
-                        help="terrain PATH.npy to score (default %(default)s)")
+    flag("--backend", "trial backend: auto = MuJoCo C on CPU, MJX on a GPU", choices=BACKENDS,
+         text="the preset's")
+    flag("--features", "features of the decision surface: k1,k2 or k1,k2,k3", type=_names,
+         text="the preset's")
+    flag("--terrain", "terrain PATH.npy to score", text="the preset's: the checked-in mock-up")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     parser.set_defaults(func=_cmd_run)
 
