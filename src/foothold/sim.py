@@ -11,8 +11,9 @@ Engines behind :func:`simulate` (open-loop joint targets in, recordings at marke
   the reference and the fast CPU path. Auto-reset on instability is disabled so that a world that
   blows up shows NaN instead of silently restarting.
 - ``"mjx"``: MJX-JAX. ``vmap`` over an ``in_axes`` Model pytree in which only ``hfield_data`` is
-  batched; the time loop is one jitted ``lax.scan``. On XLA:CPU batches run in chunks of <= 64
-  (larger vmapped batches hang there), padded to one fixed shape so one compile serves all.
+  batched; the time loop is one jitted ``lax.scan``. On XLA:CPU batches run in chunks of
+  ``MJX_CPU_CHUNK[collider]`` worlds (larger vmapped batches hang there), padded to one fixed
+  shape so one compile serves all.
 - ``"warp"``: MJX with ``impl="warp"`` where ``warp`` is importable (not installed on the
   development machine, so this path is untested there).
 - ``"auto"``: MJX-JAX when ``jax.default_backend() == "gpu"``, MuJoCo C otherwise.
