@@ -1,7 +1,7 @@
 """Slippage / |f| by terrain class over a whole sweep dataset (issue 3 criterion (b), paper Fig. 7).
 
 Classes come from each sample's foothold features, as in benchmarks/trial_acceptance.py
-(`classify`): flat, hole, deep depression (K1 <= -8 r / 2), slope into / away from f, peak/edge;
+(`_common.classify`): flat, hole, deep depression (K1 <= -8 r / 2), slope into / away from f, peak/edge;
 "unsplit" repeats the table with deep depressions counted as holes. Only samples with status ok.
 
     PYTHONPATH=src python benchmarks/slippage_by_class.py --data runs/paper_c
@@ -20,12 +20,13 @@ from types import SimpleNamespace
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from trial_acceptance import classify  # noqa: E402
+from _common import classify  # noqa: E402
 
 from foothold import dataset  # noqa: E402
 from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
+from foothold.scorer import FEATURES  # noqa: E402
+from foothold.status import STATUS  # noqa: E402
 
 CLASSES = ("flat", "hole", "deep depression", "slope into", "slope away", "peak/edge")
 
@@ -42,8 +43,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     samples = dataset.load_samples(args.data)
-    ok = samples["status"] == dataset.STATUS["ok"]
-    features = SimpleNamespace(features=np.stack([samples[k] for k in ("k1", "k2", "k3")], -1)[ok])
+    ok = samples["status"] == STATUS["ok"]
+    features = SimpleNamespace(features=np.stack([samples[k] for k in FEATURES], -1)[ok])
     slippage = samples["slippage"][ok]
     manifest = dataset.read_manifest(args.data)
     report = {"benchmark": "slippage_by_class", "data": str(args.data), "backend": manifest.get("backend"),

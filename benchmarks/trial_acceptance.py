@@ -20,49 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from bench_trials import override_text, parse_overrides  # noqa: E402
+from _common import classify, override_text, parse_overrides, sweep_sample  # noqa: E402
 
-from foothold import robot, trials  # noqa: E402
+from foothold import trials  # noqa: E402
 from foothold.runs import atomic_write_json  # noqa: E402
-from foothold.terrain import primitive_grid  # noqa: E402
-
-
-def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
-    """Every primitive variant in turn (cycled), random offsets in a +-offset square, random
-    directions in 45 deg steps."""
-    rng = np.random.default_rng(seed)
-    grid = primitive_grid()
-    variants = [grid[i % len(grid)] for i in rng.permutation(max(n_trials, len(grid)))[:n_trials]]
-    offsets = rng.uniform(-offset, offset, (n_trials, 6, 2))
-    angle = np.radians(45.0 * rng.integers(0, 8, n_trials))
-    directions = np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    return variants, trials.primitive_batch(variants, offsets, directions)
-
-
-# A cell whose 8 neighbours stand on average more than half a foot radius above it
-# (K1 <= -8 r / 2 = -32 mm): the paper's "deep depressions", which it finds "not good for foot
-# support", apart from the holes it finds best (Fig. 7 and its discussion). Fixed from the foot's
-# size, not fitted; the split was made after seeing that the deepest quartile of the K1 < -2 mm
-# class (mostly step bases, where the 8 mm sphere perches on the edge above a 5 mm cell) carried
-# that class's tail (docs/design/physics.md §5).
-DEEP_K1 = -8 * robot.FOOT_RADIUS / 2
-
-
-def classify(variants, result, *, split_deep: bool = True):
-    """Terrain class of each foot from its foothold features: 'flat' (K2 < 1 mm), 'hole'
-    (K1 < -2 mm; 'deep depression' for K1 <= DEEP_K1 when ``split_deep``), 'peak/edge'
-    (K1 > 2 mm), 'slope away' / 'slope into' (K1 ~ 0, K2 > 1 mm, K3 below / above pi/2)."""
-    k1, k2, k3 = (result.features[..., i] for i in range(3))
-    cls = np.full(k1.shape, "slope into", dtype=object)
-    cls[k3 < np.pi / 2 - 0.05] = "slope away"
-    cls[k1 > 0.002] = "peak/edge"
-    cls[k1 < -0.002] = "hole"
-    if split_deep:
-        cls[k1 <= DEEP_K1] = "deep depression"
-    cls[k2 < 0.001] = "flat"
-    return cls
+from foothold.status import STATUS  # noqa: E402
 
 
 def main(argv=None):
@@ -98,7 +62,7 @@ def main(argv=None):
     p10, p90 = np.percentile(disp_moving, [10, 90])
     report = {
         "config": dataclasses.asdict(config), "trials": args.trials, "seed": args.seed, "feet_ok": int(ok.sum()),
-        "status_counts": {k: int((moving.status == v).sum()) for k, v in trials.STATUS.items()},
+        "status_counts": {k: int((moving.status == v).sum()) for k, v in STATUS.items()},
         "wall_s": wall,
         "a_median_creep_mm": float(np.median(creep)),
         "a_creep_p90_mm": float(np.percentile(creep, 90)),
@@ -130,8 +94,8 @@ def main(argv=None):
         both = (mjx.status == 0) & (c_status == 0)
         a, b = c_slip[both], mjx.slippage[both]
         report["c_mjx"] = {"trials": n, "feet": int(both.sum()),
-                           "mjx_fell_worlds": int((mjx.status[:, 0] == trials.STATUS["fell"]).sum()),
-                           "c_fell_worlds": int((c_status[:, 0] == trials.STATUS["fell"]).sum()),
+                           "mjx_fell_worlds": int((mjx.status[:, 0] == STATUS["fell"]).sum()),
+                           "c_fell_worlds": int((c_status[:, 0] == STATUS["fell"]).sum()),
                            "spearman": float(spearmanr(a, b).statistic),
                            "median_abs_diff": float(np.median(np.abs(a - b))),
                            "median_slippage_c": float(np.median(a)),
@@ -142,7 +106,7 @@ def main(argv=None):
             sel = (heights == h)[:, None] & both
             report["c_mjx"]["by_height"][f"{h:.2f}"] = {
                 "worlds": int((heights == h).sum()),
-                "mjx_fell_worlds": int((mjx.status[heights == h, 0] == trials.STATUS["fell"]).sum()),
+                "mjx_fell_worlds": int((mjx.status[heights == h, 0] == STATUS["fell"]).sum()),
                 "spearman": float(spearmanr(c_slip[sel], mjx.slippage[sel]).statistic)}
     atomic_write_json(args.out, report)
     print(json.dumps({k: v for k, v in report.items() if k != "config"}, indent=1))

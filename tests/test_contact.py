@@ -91,9 +91,9 @@ def _mjx_sliding(model, data, n_steps):
     from foothold import mjx_collision
 
     mujoco.mj_forward(model, data)
-    mjx_collision.install(2, "surface")
     mx = mjx.put_model(model)
-    slots = jnp.asarray(contact.mjx_contact_slots(model, mx, legs=("LF",)))
+    with mjx_collision.use(2, "surface"):
+        slots = jnp.asarray(contact.mjx_contact_slots(model, mx, legs=("LF",)))
     body = jnp.asarray([model.body("LF_tibia").id])
     site = jnp.asarray([model.site("foot_LF").id])
     dt = model.opt.timestep
@@ -108,8 +108,11 @@ def _mjx_sliding(model, data, n_steps):
         return (d, slide + v * dt, path + jnp.linalg.norm(v) * dt, held), None
 
     ctrl = jnp.asarray(_ctrl(model, n_steps), jnp.float32)
-    carry0 = (mjx.put_data(model, data), jnp.zeros(3), jnp.float32(0.0), contact.initial_hold(1))
-    d, slide, path, _ = jax.jit(lambda c: jax.lax.scan(step, c, ctrl)[0])(carry0)
+    with mjx_collision.use(2, "surface"):  # traced with foothold's sphere-hfield collider
+        d0 = mjx.make_data(mx).replace(qpos=jnp.asarray(data.qpos, jnp.float32),
+                                       qvel=jnp.asarray(data.qvel, jnp.float32))
+        carry0 = (d0, jnp.zeros(3), jnp.float32(0.0), contact.initial_hold(1))
+        d, slide, path, _ = jax.jit(lambda c: jax.lax.scan(step, c, ctrl)[0])(carry0)
     return np.asarray(slide), float(path), np.asarray(d.site_xpos[0]) - data.site_xpos[0]
 
 

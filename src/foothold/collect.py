@@ -31,6 +31,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 
 from foothold import dataset, runs, sim, terrain, trials
+from foothold.status import STATUS
 
 N_FEET = dataset.N_FEET
 
@@ -189,8 +190,8 @@ def shard_arrays(plan: SweepPlan, rows: np.ndarray, valid: np.ndarray, batch: tr
         "status": np.asarray(result.status, dtype=np.int8),
     }
     bad = dataset.nonfinite_samples(arrays)
-    ok = arrays["status"] == trials.STATUS["ok"]
-    arrays["status"] = np.where(bad & ok, np.int8(trials.STATUS["nonfinite"]), arrays["status"]).astype(np.int8)
+    ok = arrays["status"] == STATUS["ok"]
+    arrays["status"] = np.where(bad & ok, np.int8(STATUS["nonfinite"]), arrays["status"]).astype(np.int8)
     return arrays
 
 
@@ -237,12 +238,12 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
         "schema": dataset.schema(),
         "sample_fields": {k: {"unit": u, "doc": d} for k, (u, d) in dataset.SAMPLE_FIELDS.items()},
         "primitives": list(terrain.PRIMITIVES),
-        "status_codes": dict(trials.STATUS),
+        "status_codes": dict(STATUS),
         "config": runs.to_jsonable(config),
         "config_hash": runs.config_hash(config),
         "seed": config.seed,
         "backend": config.trial.backend,
-        "engine": sim.ENGINES[config.trial.backend],
+        "engine": sim.engine(config.trial.backend),
         "dt": config.trial.dt,
         "versions": meta["versions"],
         "device": meta["device"],
@@ -306,7 +307,7 @@ def collect_primitives(
         if old.get("config_hash") != manifest["config_hash"]:
             raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {manifest['config_hash']}")
         # manifests older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not
-        old_engine = old.get("engine", sim.ENGINES["c"] if old.get("backend") == "c" else "mjx-jax (stock collider)")
+        old_engine = old.get("engine", sim.engine("c") if old.get("backend") == "c" else "mjx-jax (stock collider)")
         if old_engine != manifest["engine"]:
             raise runs.RunError(f"{out}: its shards came from engine {old_engine!r}, this run uses "
                                 f"{manifest['engine']!r}; start a new sweep folder")
@@ -322,7 +323,7 @@ def collect_primitives(
 
     already = sum(int(r["n_valid"]) for r in manifest["shards"])
     grid = terrain.primitive_grid()
-    nonfinite_code = str(trials.STATUS["nonfinite"])
+    nonfinite_code = str(STATUS["nonfinite"])
     with tqdm(total=config.n_trials, initial=already, unit="trial", desc="primitive sweep",
               disable=not progress, dynamic_ncols=True) as bar:
         for index in todo:

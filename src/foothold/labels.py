@@ -22,7 +22,7 @@ from typing import Mapping
 import numpy as np
 
 from foothold import robot
-from foothold.dataset import STATUS
+from foothold.status import STATUS
 from foothold.terrain import PRIMITIVES
 
 FLAT_K2 = 0.001  # m

@@ -11,8 +11,9 @@ Engines behind :func:`simulate` (open-loop joint targets in, recordings at marke
   the reference and the fast CPU path. Auto-reset on instability is disabled so that a world that
   blows up shows NaN instead of silently restarting.
 - ``"mjx"``: MJX-JAX. ``vmap`` over an ``in_axes`` Model pytree in which only ``hfield_data`` is
-  batched; the time loop is one jitted ``lax.scan``. On XLA:CPU batches run in chunks of <= 64
-  (larger vmapped batches hang there), padded to one fixed shape so one compile serves all.
+  batched; the time loop is one jitted ``lax.scan``. On XLA:CPU batches run in chunks of
+  ``MJX_CPU_CHUNK[collider]`` worlds (larger vmapped batches hang there), padded to one fixed
+  shape so one compile serves all.
 - ``"warp"``: MJX with ``impl="warp"`` where ``warp`` is importable (not installed on the
   development machine, so this path is untested there).
 - ``"auto"``: MJX-JAX when ``jax.default_backend() == "gpu"``, MuJoCo C otherwise.
@@ -25,6 +26,7 @@ convention) and the trunk pose after it, identically in both engines.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import os
@@ -45,9 +47,19 @@ HFIELD_BASE = 0.02  # m, depth of the hfield box below Z_MIN
 # prism collider, already 64 with the "surface" one)
 MJX_CPU_CHUNK = {"prisms": 64, "surface": 32}
 BACKENDS = ("auto", "c", "mjx", "warp")
-# What produced the contacts, per resolved backend. Recorded in sweep manifests; a sweep refuses
-# to resume across a change (MJX-JAX results changed with foothold.mjx_collision).
-ENGINES = {"c": "mujoco-c", "mjx": "mjx-jax+foothold.mjx_collision/1", "warp": "mjx-warp"}
+
+
+def engine(backend: str) -> str:
+    """What produces the contacts of a resolved backend: recorded in sweep manifests, where a
+    sweep refuses to resume across a change. The MJX-JAX tag carries
+    ``foothold.mjx_collision.COLLIDER_VERSION``, which changes whenever that collider's output does."""
+    if backend == "mjx":
+        from foothold.mjx_collision import COLLIDER_VERSION
+
+        return f"mjx-jax+foothold.mjx_collision/{COLLIDER_VERSION}"
+    if backend not in ("c", "warp"):
+        raise BackendError(f"no engine for backend {backend!r}; resolve it first (resolve_backend)")
+    return {"c": "mujoco-c", "warp": "mjx-warp"}[backend]
 
 
 class BackendError(ValueError):
@@ -339,14 +351,17 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     from foothold import mjx_collision
 
     if impl == "jax":
-        mjx_collision.install(contacts, collider)  # checks the MJX release before any tracing
+        mjx_collision.check_mjx()  # before any tracing: refuses an MJX whose private functions changed
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
     mx = mjx.put_model(hot, impl=impl)
     in_axes = jax.tree_util.tree_map(lambda _: None, mx).replace(hfield_data=0)
     sites = jnp.asarray(foot_site_ids(model))
     tibias = jnp.asarray(model.site_bodyid[foot_site_ids(model)])
-    slots = jnp.asarray(contact.mjx_contact_slots(model, mx, impl))
+    # the contact layout of the collider the runner traces with
+    scope = mjx_collision.use(contacts, collider) if impl == "jax" else contextlib.nullcontext()
+    with scope:
+        slots = jnp.asarray(contact.mjx_contact_slots(model, mx, impl))
     dt = float(model.opt.timestep)
     hold = contact.hold_steps(dt)
     marks_arr = jnp.asarray(marks)
@@ -391,10 +406,10 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
     @jax.jit
     def run(hfield_data, qpos0, qvel0, ctrl):
-        if impl == "jax":  # MJX reads its collider table while tracing: set ours for this runner
-            mjx_collision.install(contacts, collider)
-        # one Model whose hfield_data carries the batch axis; every other leaf is shared
-        return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
+        # MJX reads its collider table while tracing: ours for this trace only, then MJX's again
+        scope = mjx_collision.use(contacts, collider) if impl == "jax" else contextlib.nullcontext()
+        with scope:  # one Model whose hfield_data carries the batch axis; every other leaf is shared
+            return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
     _RUNNERS[key] = (run, model)  # keep the model alive so its id stays unique
     return run
