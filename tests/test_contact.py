@@ -77,7 +77,7 @@ def _c_sliding(model, data, n_steps):
         data.ctrl[:] = u
         mujoco.mj_step(model, data)
         sensordata.append(data.sensordata.copy())
-    v = contact.c_slip_velocity(np.array(sensordata)[None], layout, model.opt.timestep)[0, :, 0]
+    v = contact.c_slip_velocity(np.array(sensordata)[None], layout, model.opt.timestep)[0][0, :, 0]
     dt = model.opt.timestep
     return v.sum(axis=0) * dt, np.linalg.norm(v, axis=-1).sum() * dt, data.site_xpos[0] - start
 

@@ -156,8 +156,12 @@ def test_local_maps_match_full_feature_maps(rng):
     assert K.shape == (3, N, N, 3) and k4.shape == (N, N)
     full = features.feature_maps(z, 0.005, f[0])
     ref = np.stack([np.asarray(m) for m in full], axis=-1)
-    np.testing.assert_allclose(K[0], ref[13:28, 18:33], atol=1e-7)
+    # K1, K2 to the float; K3 to float32 rounding of two separately compiled programs of the
+    # same per-cell formula (gathered cells vs the whole grid): 2.4e-7 rad seen
+    np.testing.assert_allclose(K[0, ..., :2], ref[13:28, 18:33, :2], atol=1e-7)
+    np.testing.assert_allclose(K[0, ..., 2], ref[13:28, 18:33, 2], atol=1e-6)
     full1 = np.stack([np.asarray(m) for m in features.feature_maps(z, 0.005, f[1])], axis=-1)
-    np.testing.assert_allclose(K[1, N // 2, N // 2], full1[0, 49], atol=1e-7)
+    np.testing.assert_allclose(K[1, N // 2, N // 2, :2], full1[0, 49, :2], atol=1e-7)
+    np.testing.assert_allclose(K[1, N // 2, N // 2, 2], full1[0, 49, 2], atol=1e-6)
     with pytest.raises(ScorerFormatError):
         scorer.local_maps(z, 0.005, np.array([[40, 0]]), f[:1])

@@ -78,11 +78,15 @@ class FeatureBounds(NamedTuple):
     high: np.ndarray  # (d,)
 
     @classmethod
-    def from_data(cls, K: np.ndarray) -> "FeatureBounds":
+    def from_data(cls, K: np.ndarray, quantile: float = 0.0) -> "FeatureBounds":
+        """The range of the samples per feature; with ``quantile`` q > 0 the [q, 1 - q] quantile
+        range instead (the few most extreme samples then lie outside: unknown terrain)."""
         K = np.asarray(K, dtype=np.float64)
         if K.ndim != 2 or not np.isfinite(K).all():
             raise BasisError(f"feature bounds need finite (N, d) features, got shape {K.shape}")
-        low, high = K.min(axis=0), K.max(axis=0)
+        if not 0.0 <= quantile < 0.5:
+            raise BasisError(f"bounds quantile must be in [0, 0.5), got {quantile}")
+        low, high = np.quantile(K, quantile, axis=0), np.quantile(K, 1.0 - quantile, axis=0)
         pad = np.where(high > low, 0.0, 0.5)  # a constant feature still gets a non-zero range
         return cls(low=low - pad, high=high + pad)
 

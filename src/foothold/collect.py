@@ -30,7 +30,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from foothold import dataset, runs, sim, terrain, trials
+from foothold import dataset, robot, runs, sim, terrain, trials
 from foothold.status import STATUS
 
 N_FEET = dataset.N_FEET
@@ -238,6 +238,8 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
         "schema": dataset.schema(),
         "sample_fields": {k: {"unit": u, "doc": d} for k, (u, d) in dataset.SAMPLE_FIELDS.items()},
         "primitives": list(terrain.PRIMITIVES),
+        # K1..K3 of the samples are computed on the foot surface (foothold.foot_surface)
+        "feature_surface": {"surface": "foot", "foot_radius": robot.FOOT_RADIUS},
         "status_codes": dict(STATUS),
         "config": runs.to_jsonable(config),
         "config_hash": runs.config_hash(config),

@@ -81,15 +81,16 @@ def hold_contacts(held: Held, found: jax.Array, normal: jax.Array, steps: int) -
     return Held(normal=normal, since=since), since < steps, normal
 
 
-def held_series(found: jax.Array, normal: jax.Array, steps: int) -> tuple[jax.Array, jax.Array]:
-    """The hold over a whole series: ``found (T, n)``, ``normal (T, n, 3)`` -> touching (T, n)
-    and normals (T, n, 3)."""
+def held_series(found: jax.Array, normal: jax.Array, steps: int, held: Held | None = None):
+    """The hold over a series: ``found (T, n)``, ``normal (T, n, 3)`` -> touching (T, n),
+    normals (T, n, 3) and the carry after the last step (to continue the series later)."""
     def step(held, xs):
         held, touching, n = hold_contacts(held, *xs, steps)
         return held, (touching, n)
 
-    _, (touching, normals) = jax.lax.scan(step, initial_hold(found.shape[1]), (found, normal))
-    return touching, normals
+    held = initial_hold(found.shape[1]) if held is None else held
+    held, (touching, normals) = jax.lax.scan(step, held, (found, normal))
+    return touching, normals, held
 
 
 # --- MuJoCo C: the foot sensors of mjcf/ragno.xml --------------------------------------------
@@ -110,17 +111,22 @@ def c_sensor_layout(model, legs=robot.LEGS) -> dict[str, np.ndarray]:
 
 
 @functools.partial(jax.jit, static_argnames="steps")
-def _c_slip(found, normal, vel, angvel, steps):
-    touching, normals = jax.vmap(held_series, in_axes=(0, 0, None))(found, normal, steps)
-    return slip_velocity(FootContacts(vel=vel, angvel=angvel, normal=normals, touching=touching))
+def _c_slip(found, normal, vel, angvel, held, steps):
+    touching, normals, held = jax.vmap(held_series, in_axes=(0, 0, None, 0))(found, normal, steps, held)
+    return slip_velocity(FootContacts(vel=vel, angvel=angvel, normal=normals, touching=touching)), held
 
 
-def c_slip_velocity(sensordata: np.ndarray, layout: dict[str, np.ndarray], dt: float) -> np.ndarray:
-    """(B, T, n, 3) sliding velocities from MuJoCo C sensor data ``(B, T, nsensordata)``."""
+def c_slip_velocity(sensordata: np.ndarray, layout: dict[str, np.ndarray], dt: float,
+                    held: Held | None = None) -> tuple[np.ndarray, Held]:
+    """(B, T, n, 3) sliding velocities from MuJoCo C sensor data ``(B, T, nsensordata)``, and
+    the hold's carry after them: pass it back to continue the same worlds' series."""
     as32 = lambda k: jnp.asarray(sensordata[..., layout[k]], jnp.float32)  # noqa: E731
     found = jnp.asarray(sensordata[..., layout["found"]] > 0)
-    out = _c_slip(found, -as32("normal"), as32("vel"), as32("angvel"), hold_steps(dt))
-    return np.asarray(out, np.float64)
+    if held is None:
+        start = initial_hold(found.shape[2])
+        held = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (found.shape[0],) + x.shape), start)
+    out, held = _c_slip(found, -as32("normal"), as32("vel"), as32("angvel"), held, hold_steps(dt))
+    return np.asarray(out, np.float64), held
 
 
 # --- MJX-JAX ---------------------------------------------------------------------------------

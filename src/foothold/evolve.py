@@ -54,7 +54,11 @@ class EvolveConfig:
     chunk: int = 25  # generations per jitted scan (and per checkpoint)
     n_genes: tuple[int, ...] = (4, 6, 8, 10, 12)  # candidates for m
     selection: str = "heldout"  # "heldout" (mean |error| on held-out pf) or "aic"
-    cell_weights: str = "uniform"  # pf point weights: "uniform" (the paper), "count", "sqrt_count"
+    # pf point weights: "uniform" (the paper), "count", "sqrt_count". sqrt_count by default: the
+    # cells of a sweep hold 3 to thousands of samples, and with equal weights the fit traded
+    # the dense flat cells (P = -0.04 there, below any slippage) for sparse corner cells
+    # (docs/design/learning.md, "Weights and grid")
+    cell_weights: str = "sqrt_count"
     holdout: float = 0.2  # share of pf points held out
     a_bound: float = 1.5  # |a| <= a_bound, in normalised feature units (K range = [-1, 1])
     b_max: float = 3.49  # 0 <= b <= b_max: power exponents round(b) in 0..3
@@ -68,6 +72,9 @@ class EvolveConfig:
     max_condition: float = basis.DEFAULT_MAX_CONDITION
     bins: int | tuple[int, ...] = 12  # cell-means grid per feature (paper Fig. 6)
     min_count: int = 3
+    # the grid spans each feature's [q, 1 - q] sample quantiles (0: the full sample range); the
+    # 0.5 % most extreme samples per side stretched the grid over cells holding next to nothing
+    bounds_quantile: float = 0.005
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -83,6 +90,8 @@ class EvolveConfig:
             raise EvolveError("generations and chunk must be >= 1")
         if not self.n_genes or min(self.n_genes) < 1:
             raise EvolveError(f"n_genes must be positive gene counts, got {self.n_genes}")
+        if not 0.0 <= self.bounds_quantile < 0.5:
+            raise EvolveError(f"bounds_quantile must be in [0, 0.5), got {self.bounds_quantile}")
         if not 0.0 <= self.holdout < 1.0:
             raise EvolveError(f"holdout must be in [0, 1), got {self.holdout}")
         if self.selection == "heldout" and self.holdout == 0:
@@ -474,7 +483,7 @@ def prepare_pf(K, r, config: EvolveConfig = EvolveConfig()) -> tuple[PfPoints, F
     finite = np.isfinite(K).all(axis=1) & np.isfinite(r)
     if finite.sum() < 2:
         raise EvolveError("fewer than two samples with finite features and slippage")
-    bounds = FeatureBounds.from_data(K[finite])
+    bounds = FeatureBounds.from_data(K[finite], config.bounds_quantile)
     pf = cell_means(K[finite], r[finite], bins=config.bins, min_count=config.min_count,
                     ranges=list(zip(bounds.low, bounds.high)))
     return pf, bounds

@@ -164,6 +164,22 @@ def ring_features(block, cell: float, f) -> jax.Array:
                           jnp.asarray(f, jnp.float32))
 
 
+SURFACES = ("foot", "terrain")  # where features are computed: the foot surface or the grid itself
+
+
+def feature_surface(z, cell: float, surface: str = "foot", radius: float | None = None):
+    """The heights K1..K3 are computed on: the foot surface of ``z`` (``foothold.foot_surface``:
+    what a sphere foot of ``radius``, default the robot's, touches) or the terrain grid itself
+    (the paper's raw map)."""
+    if surface not in SURFACES:
+        raise FeatureError(f"feature surface must be one of {SURFACES}, got {surface!r}")
+    if surface == "terrain":
+        return z
+    from foothold import foot_surface, robot
+
+    return foot_surface.foot_surface(z, cell, robot.FOOT_RADIUS if radius is None else radius)
+
+
 def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 

@@ -16,7 +16,7 @@ import numpy as np
 from foothold import evolve, runs
 from foothold.evolve import EvolveConfig
 from foothold.scorer import (
-    FEATURES, K_DISTANCE, Scorer, ScorerConfig, ScorerFormatError, check_features,
+    FEATURES, K_DISTANCE, Scorer, ScorerConfig, ScorerFormatError, Support, check_features,
 )
 from foothold.status import STATUS
 
@@ -59,7 +59,11 @@ def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = Tr
                             progress=progress)
     surface.metadata.update(n_samples=int(len(r)), data=str(config.data))
     threshold = float(np.quantile(pf.mean, config.threshold_quantile))
-    scorer = Scorer(surface, ScorerConfig(k=config.k, q_threshold=threshold), tuple(config.features))
+    where = dataset.read_manifest(config.data).get("feature_surface", {"surface": "terrain"})
+    scorer = Scorer(surface, ScorerConfig(k=config.k, q_threshold=threshold), tuple(config.features),
+                    support=Support.from_bins(pf.edges, pf.index),
+                    feature_surface=where["surface"],
+                    foot_radius=float(where.get("foot_radius", Scorer.foot_radius)))
     scorer.save(out / "scorer.json")
     runs.atomic_write_npz(out / "pf.npz", centers=pf.centers, mean=pf.mean, count=pf.count,
                           index=pf.index, **{f"edges_{j}": e for j, e in enumerate(pf.edges)})

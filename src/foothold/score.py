@@ -47,13 +47,14 @@ def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
     if ((center_rc < 0) | (center_rc >= np.array(terrain.z.shape))).any():
         raise ScorerFormatError(f"centre ({cx}, {cy}) lies off the terrain")
     out = runs.prepare_run(out, config, kind="score")
-    full = features.feature_maps(terrain.z, terrain.cell, f)
+    surface = np.asarray(scorer.heights_for_features(terrain.z, terrain.cell))  # what K1..K3 are of
+    full = features.feature_maps(surface, terrain.cell, f)
     K_full = np.stack([np.asarray(m) for m in full], axis=-1)
     whole = scorer.select(K_full[None], np.zeros(terrain.z.shape))
     runs.atomic_write_bytes(out / "q_map.npy", _npy_bytes(whole.q[0]))
     runs.atomic_write_bytes(out / "verdict_map.npy", _npy_bytes(whole.verdict[0]))
 
-    K, k4 = local_maps(terrain.z, terrain.cell, center_rc, f[None])
+    K, k4 = local_maps(surface, terrain.cell, center_rc, f[None])
     half = LOCAL_MAP // 2
     r_idx = np.clip(center_rc[0, 0] + np.arange(-half, half + 1), 0, rows - 1)
     c_idx = np.clip(center_rc[0, 1] + np.arange(-half, half + 1), 0, cols - 1)

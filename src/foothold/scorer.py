@@ -19,6 +19,7 @@ rather than by weak support. ``assess_local_maps`` is pure jnp, batched over any
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 from pathlib import Path
@@ -28,13 +29,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foothold import runs
+from foothold import robot, runs
 from foothold.basis import DecisionSurface, Genes, surface_values, within_bounds
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
 LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)
-FORMAT_VERSION = 1
+# /2: features on the foot surface (feature_surface, foot_radius) and the support grid
+FORMAT_VERSION = 2
 FORMAT_NAME = "foothold.scorer"
+# A cell's K may lie this many bins (Chebyshev, in the pf grid of learning) from the nearest
+# populated bin. P is fitted to the cell means at bin centres: within one bin of them it
+# interpolates between fitted points; two bins out it extrapolates over a bin it never saw.
+SUPPORT_BINS = 1
 
 # Per-cell verdicts; the lowest code that applies is reported.
 EXCLUSION = {"ok": 0, "unreachable": 1, "unknown": 2, "weak": 3}
@@ -55,6 +61,70 @@ def check_features(names) -> tuple[str, ...]:
     return names
 
 
+class Support(NamedTuple):
+    """Where learning saw data: the pf grid (``edges`` per feature) and, per bin, the Chebyshev
+    distance in bins to the nearest populated one (``distance``, flattened C-order; capped)."""
+
+    edges: tuple[np.ndarray, ...]  # per feature, bins + 1 edges (regular)
+    shape: tuple[int, ...]  # bins per feature
+    distance: np.ndarray  # (prod(shape),) int32
+    occupied: np.ndarray  # (k, d) int, the populated bins (what the file keeps)
+
+    @property
+    def low(self) -> np.ndarray:
+        return np.array([e[0] for e in self.edges])
+
+    @property
+    def width(self) -> np.ndarray:
+        return np.array([(e[-1] - e[0]) / (len(e) - 1) for e in self.edges])
+
+    @classmethod
+    def from_bins(cls, edges, occupied, cap: int = 16) -> "Support":
+        edges = [np.asarray(e, np.float64) for e in edges]
+        shape = tuple(len(e) - 1 for e in edges)
+        occupied = np.asarray(occupied, np.int64).reshape(-1, len(shape))
+        if occupied.size == 0 or any(n < 1 for n in shape):
+            raise ScorerFormatError("a support grid needs bins and at least one populated bin")
+        if ((occupied < 0) | (occupied >= np.array(shape))).any():
+            raise ScorerFormatError("populated bins lie outside the support grid")
+        for e in edges:
+            if not (np.isfinite(e).all() and np.all(np.diff(e) > 0)):
+                raise ScorerFormatError("support grid edges must be finite and increasing")
+        distance = np.full(shape, cap, np.int32)
+        reached = np.zeros(shape, bool)
+        reached[tuple(occupied.T)] = True
+        distance[reached] = 0
+        for step in range(1, cap):  # Chebyshev dilation, one ring of bins per step
+            grown = reached.copy()
+            for axis in range(len(shape)):
+                for shift in (1, -1):
+                    moved = np.roll(grown, shift, axis=axis)
+                    edge = [slice(None)] * len(shape)
+                    edge[axis] = 0 if shift == 1 else -1
+                    moved[tuple(edge)] = False
+                    grown |= moved
+            distance[grown & ~reached] = step
+            reached = grown
+        return cls(tuple(edges), shape, distance.ravel(), occupied)
+
+    def arrays(self, dtype=jnp.float32) -> tuple:
+        """(low, width, shape, distance) as jnp arrays: the ``support`` of assess_local_maps."""
+        return (jnp.asarray(self.low, dtype), jnp.asarray(self.width, dtype),
+                jnp.asarray(self.shape, jnp.int32), jnp.asarray(self.distance, jnp.int32))
+
+
+def support_distance(support: tuple, features):
+    """Bins (Chebyshev) from features (..., d) to the nearest populated bin of learning; a large
+    number outside the grid. Pure jnp (the gait calls it inside jit)."""
+    low, width, shape, distance = support
+    index = jnp.floor((features - low) / width).astype(jnp.int32)
+    index = jnp.where(index == shape, shape - 1, index)  # the upper edge belongs to the last bin
+    outside = jnp.any((index < 0) | (index >= shape), axis=-1)
+    strides = jnp.concatenate([jnp.cumprod(shape[::-1])[::-1][1:], jnp.ones(1, jnp.int32)])
+    flat = jnp.sum(jnp.clip(index, 0, shape - 1) * strides, axis=-1)
+    return jnp.where(outside, jnp.iinfo(jnp.int32).max, distance[flat])
+
+
 class Assessment(NamedTuple):
     q: jax.Array  # (..., n, n) Q per cell (inf where P is undefined)
     verdict: jax.Array  # (..., n, n) int8, EXCLUSION codes
@@ -64,16 +134,21 @@ class Assessment(NamedTuple):
 
 
 def assess_local_maps(surface: tuple, features, k4, reachable, *, k: float, q_threshold: float,
-                      tolerance: float = 0.0) -> Assessment:
+                      tolerance: float = 0.0, support: tuple | None = None,
+                      support_bins: int = SUPPORT_BINS) -> Assessment:
     """Q, exclusions and argmin for local maps. ``surface`` = (genes, coef, low, high) arrays;
     ``features`` (..., n, n, d) with K1, K2 in m and K3 in rad; ``k4`` (..., n, n) in m;
-    ``reachable`` (..., n, n) bool. Broadcasts k4 / reachable over the leading axes."""
+    ``reachable`` (..., n, n) bool. Broadcasts k4 / reachable over the leading axes. A cell is
+    unknown outside the learned bounds and, with ``support`` (``Support.arrays()``), when its K
+    lies more than ``support_bins`` bins from every populated bin of learning."""
     genes, coef, low, high = surface
     batch = features.shape[:-3]
     n_rows, n_cols = features.shape[-3:-1]
     p = surface_values(genes, coef, low, high, features)
     q = p + k * k4
     inside = within_bounds(features, low, high, tolerance)
+    if support is not None:
+        inside = inside & (support_distance(support, features) <= support_bins)
     finite = jnp.isfinite(q) & jnp.all(jnp.isfinite(features), axis=-1)
     reachable = jnp.broadcast_to(reachable, q.shape)
     verdict = jnp.where(
@@ -89,10 +164,10 @@ def assess_local_maps(surface: tuple, features, k4, reachable, *, k: float, q_th
     return Assessment(q, verdict, best_rc, best_q, jnp.isfinite(best_q))
 
 
-@jax.jit
-def _assess_jit(surface, features, k4, reachable, k, q_threshold, tolerance):
+@functools.partial(jax.jit, static_argnames="support_bins")
+def _assess_jit(surface, features, k4, reachable, k, q_threshold, tolerance, support, support_bins):
     return assess_local_maps(surface, features, k4, reachable, k=k, q_threshold=q_threshold,
-                             tolerance=tolerance)
+                             tolerance=tolerance, support=support, support_bins=support_bins)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -100,10 +175,13 @@ class ScorerConfig:
     k: float = K_DISTANCE  # 1/m
     q_threshold: float = np.inf  # P (the support part of Q) above this: weak foothold, excluded
     bounds_tolerance: float = 0.0  # share of each feature's learned range allowed outside it
+    support_bins: int = SUPPORT_BINS  # bins a cell's K may lie from the nearest populated one
 
     def __post_init__(self):
         if not (np.isfinite(self.k) and self.k >= 0):
             raise ScorerFormatError(f"k must be finite and >= 0, got {self.k}")
+        if int(self.support_bins) != self.support_bins or self.support_bins < 0:
+            raise ScorerFormatError(f"support_bins must be an integer >= 0, got {self.support_bins}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -113,12 +191,23 @@ class Scorer:
     surface: DecisionSurface
     config: ScorerConfig = ScorerConfig()
     features: tuple[str, ...] = FEATURES
+    support: Support | None = None  # where learning saw data (None: the bounds alone)
+    feature_surface: str = "foot"  # K1..K3 on the foot surface or on the terrain (features.SURFACES)
+    foot_radius: float = robot.FOOT_RADIUS  # m, of the foot surface
 
     def __post_init__(self):
+        from foothold.features import SURFACES
+
         if len(self.features) != self.surface.n_features:
             raise ScorerFormatError(f"features {self.features} do not match the surface's "
                                     f"{self.surface.n_features} inputs")
         check_features(self.features)
+        if self.feature_surface not in SURFACES:
+            raise ScorerFormatError(f"feature_surface must be one of {SURFACES}, got {self.feature_surface!r}")
+        if not (np.isfinite(self.foot_radius) and 0 < self.foot_radius <= 0.05):
+            raise ScorerFormatError(f"foot_radius must be in (0, 0.05] m, got {self.foot_radius}")
+        if self.support is not None and len(self.support.shape) != self.surface.n_features:
+            raise ScorerFormatError("the support grid has another number of features than the surface")
 
     def _surface_arrays(self):
         """float64 device copies of the surface, made once (call inside enable_x64)."""
@@ -158,10 +247,17 @@ class Scorer:
                                     f"maps {K123.shape[:-1]}") from exc
         columns = list(self.feature_columns)
         with jax.enable_x64(True):
+            support = None if self.support is None else self.support.arrays(jnp.float64)
             out = _assess_jit(self._surface_arrays(), jnp.asarray(K123[..., columns]), jnp.asarray(k4),
                               jnp.asarray(reachable), self.config.k, float(self.config.q_threshold),
-                              self.config.bounds_tolerance)
+                              self.config.bounds_tolerance, support, int(self.config.support_bins))
             return Assessment(*(np.asarray(x) for x in out))
+
+    def heights_for_features(self, z, cell: float):
+        """The surface this scorer's K1..K3 are computed on, for a terrain grid ``z``."""
+        from foothold.features import feature_surface
+
+        return feature_surface(z, cell, self.feature_surface, self.foot_radius)
 
     # --- files ---------------------------------------------------------------------------
 
@@ -174,6 +270,12 @@ class Scorer:
             "k_unit": "1/m (K4 in m)",
             "q_threshold": None if np.isinf(self.config.q_threshold) else self.config.q_threshold,
             "bounds_tolerance": self.config.bounds_tolerance,
+            "support_bins": int(self.config.support_bins),
+            "feature_surface": self.feature_surface,
+            "foot_radius": self.foot_radius,
+            "support": None if self.support is None else {
+                "edges": [e.tolist() for e in self.support.edges],
+                "occupied": self.support.occupied.tolist()},
             "surface": self.surface.to_dict(),
         }
 
@@ -193,9 +295,13 @@ class Scorer:
                 k=float(obj["k"]),
                 q_threshold=np.inf if threshold is None else float(threshold),
                 bounds_tolerance=float(obj.get("bounds_tolerance", 0.0)),
+                support_bins=int(obj.get("support_bins", SUPPORT_BINS)),
             )
             surface = DecisionSurface.from_dict(obj["surface"])
-            return cls(surface, config, tuple(str(f) for f in obj["features"]))
+            grid = obj.get("support")
+            support = None if grid is None else Support.from_bins(grid["edges"], grid["occupied"])
+            return cls(surface, config, tuple(str(f) for f in obj["features"]), support,
+                       str(obj["feature_surface"]), float(obj["foot_radius"]))
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, ScorerFormatError):
                 raise
@@ -221,9 +327,10 @@ class Scorer:
 
 def local_maps(z, cell: float, centers_rc, f, *, size: int = LOCAL_MAP):
     """K1..K3 local maps (L, size, size, 3) around cells ``centers_rc`` (L, 2) = (row, col) of
-    grid ``z`` (m), with one foot-movement vector per map ``f`` (L, 3) (world frame, m), plus
-    K4 (size, size) m. Each window is cut with a one-cell margin from the edge-padded terrain,
-    so K1..K3 equal those of the full map (same padding as ``foothold.features``)."""
+    grid ``z`` (m; the surface the scorer's features are computed on, see
+    ``Scorer.heights_for_features``), with one foot-movement vector per map ``f`` (L, 3) (world
+    frame, m), plus K4 (size, size) m. Cells near the border see it edge-padded (as in
+    ``foothold.features``), so K1..K3 equal those of the full map."""
     from foothold import features
     from foothold.terrain import validate_cell, validate_heights
 
@@ -239,10 +346,30 @@ def local_maps(z, cell: float, centers_rc, f, *, size: int = LOCAL_MAP):
         raise ScorerFormatError("local map centres must lie on the terrain grid")
     if size < 1 or size % 2 == 0:
         raise ScorerFormatError(f"local map size must be odd and positive, got {size}")
-    half = size // 2 + 1  # window half-size with the one-cell margin
-    padded = np.pad(z, half, mode="edge")
-    windows = np.stack([padded[r: r + 2 * half + 1, c: c + 2 * half + 1] for r, c in centers])
-    maps = jax.vmap(features.feature_maps, in_axes=(0, None, 0))(jnp.asarray(windows), cell, jnp.asarray(f))
-    K = np.stack([np.asarray(m)[:, 1:-1, 1:-1] for m in maps], axis=-1)
+    K = window_features(jnp.asarray(z, jnp.float32), cell, jnp.asarray(centers, jnp.int32),
+                        jnp.asarray(f), size)
     k4 = np.asarray(features.k4_map((size, size), cell, (size // 2, size // 2)))
-    return K, k4
+    return np.asarray(K), k4
+
+
+def window_rc(center_rc, size: int = LOCAL_MAP):
+    """(..., size, size, 2) grid cells of the local maps centred on ``center_rc`` (..., 2)."""
+    offsets = jnp.arange(size) - size // 2
+    rows = center_rc[..., 0, None, None] + offsets[:, None]
+    cols = center_rc[..., 1, None, None] + offsets[None, :]
+    return jnp.stack(jnp.broadcast_arrays(rows, cols), axis=-1)
+
+
+def window_features(z, cell: float, center_rc, f, size: int = LOCAL_MAP):
+    """K1..K3 (..., size, size, 3) of the local maps of grid ``z`` centred on ``center_rc``
+    (..., 2), with movement vectors ``f`` (..., 3). Pure jnp (the gait calls it inside jit);
+    cells beyond the grid read its edge cells, as the feature maps' padding does."""
+    from foothold import features
+
+    rc = window_rc(center_rc, size)  # (..., size, size, 2)
+    ring = jnp.asarray(np.array([(0, 0)] + list(features.RING_OFFSETS)), jnp.int32)
+    block = rc[..., None, :] + ring  # (..., size, size, 9, 2)
+    rows = jnp.clip(block[..., 0], 0, z.shape[0] - 1)
+    cols = jnp.clip(block[..., 1], 0, z.shape[1] - 1)
+    f_cells = jnp.broadcast_to(f[..., None, None, :], rc.shape[:-1] + (3,))
+    return features.ring_features(z[rows, cols], cell, f_cells)

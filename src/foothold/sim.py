@@ -134,10 +134,14 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
+Z_RANGE = (Z_MIN, Z_MIN + Z_ELEVATION)  # m, the trial worlds' vertical map
+
+
 def build_spec(world_shape: tuple[int, int], cell: float, origin: tuple[float, float],
-               config: SimConfig = SimConfig()) -> mujoco.MjSpec:
+               config: SimConfig = SimConfig(), z_range: tuple[float, float] = Z_RANGE) -> mujoco.MjSpec:
     """Robot + one flat hfield over the world grid (rows = +y, cols = +x, cell centres = hfield
-    vertices), with the contact settings of ``config`` on both the feet and the terrain."""
+    vertices), with the contact settings of ``config`` on both the feet and the terrain;
+    ``z_range`` (m) is the fixed vertical map every world's heights must lie in."""
     rows, cols = world_shape
     spec = mujoco.MjSpec.from_file(str(MJCF_PATH))
     spec.option.timestep = config.dt
@@ -150,7 +154,7 @@ def build_spec(world_shape: tuple[int, int], cell: float, origin: tuple[float, f
     if not config.joint_limits:
         spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_LIMIT
     flat = Terrain(z=np.zeros((rows, cols), np.float32), cell=cell, origin=origin)
-    hf = to_hfield(flat, z_min=Z_MIN, elevation=Z_ELEVATION, base=HFIELD_BASE)
+    hf = to_hfield(flat, z_min=z_range[0], elevation=z_range[1] - z_range[0], base=HFIELD_BASE)
     asset = spec.add_hfield()
     asset.name = "terrain"
     asset.nrow, asset.ncol = rows, cols
@@ -169,34 +173,35 @@ def build_spec(world_shape: tuple[int, int], cell: float, origin: tuple[float, f
 
 @functools.lru_cache(maxsize=8)
 def build_model(world_shape: tuple[int, int], cell: float, origin: tuple[float, float],
-                config: SimConfig = SimConfig()) -> mujoco.MjModel:
+                config: SimConfig = SimConfig(), z_range: tuple[float, float] = Z_RANGE) -> mujoco.MjModel:
     """Compiled scene (cached; treat as read-only, copy before changing hfield data)."""
-    model = build_spec(tuple(world_shape), float(cell), tuple(origin), config).compile()
+    model = build_spec(tuple(world_shape), float(cell), tuple(origin), config,
+                       tuple(float(v) for v in z_range)).compile()
     model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
     return model
 
 
-def check_world_heights(heights: np.ndarray) -> np.ndarray:
-    """Checks world heights ``(B, rows, cols)`` (m) against the fixed vertical map; raises
-    :class:`TerrainError` for NaN/Inf or heights outside [Z_MIN, Z_MIN + Z_ELEVATION]."""
+def check_world_heights(heights: np.ndarray, z_range: tuple[float, float] = Z_RANGE) -> np.ndarray:
+    """Checks world heights ``(B, rows, cols)`` (m) against the fixed vertical map ``z_range``;
+    raises :class:`TerrainError` for NaN/Inf or heights outside it."""
     z = np.asarray(heights)
     if z.ndim != 3:
         raise TerrainError(f"world heights must be (B, rows, cols), got shape {z.shape}")
     if not np.all(np.isfinite(z)):
         raise TerrainError("world heights hold NaN/Inf")
     lo, hi = float(z.min()), float(z.max())
-    if lo < Z_MIN - 1e-7 or hi > Z_MIN + Z_ELEVATION + 1e-7:
+    if lo < z_range[0] - 1e-7 or hi > z_range[1] + 1e-7:
         raise TerrainError(f"world heights [{lo:.4f}, {hi:.4f}] m fall outside the fixed hfield "
-                           f"range [{Z_MIN}, {Z_MIN + Z_ELEVATION}] m")
+                           f"range [{z_range[0]}, {z_range[1]}] m")
     return z
 
 
-def hfield_batch(heights: np.ndarray) -> np.ndarray:
+def hfield_batch(heights: np.ndarray, z_range: tuple[float, float] = Z_RANGE) -> np.ndarray:
     """World heights ``(B, rows, cols)`` (m) -> normalised hfield data ``(B, rows * cols)``
-    float32 on the fixed vertical map (checked by :func:`check_world_heights`)."""
-    z = check_world_heights(heights)
-    data = np.clip((z.astype(np.float64) - Z_MIN) / Z_ELEVATION, 0.0, 1.0).astype(np.float32)
-    return data.reshape(z.shape[0], -1)
+    float32 on the fixed vertical map ``z_range`` (checked by :func:`check_world_heights`)."""
+    z = check_world_heights(heights, z_range)
+    data = np.clip((z.astype(np.float64) - z_range[0]) / (z_range[1] - z_range[0]), 0.0, 1.0)
+    return data.astype(np.float32).reshape(z.shape[0], -1)
 
 
 def foot_site_ids(model: mujoco.MjModel) -> np.ndarray:
@@ -274,7 +279,7 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 128) -> R
         trunk_z = qpos[:, :, 2]
         upright = _upright(qpos[:, :, 3:7])
         slide, slide_path = _cumulative_slide(
-            contact.c_slip_velocity(sensordata, layout, model.opt.timestep), model.opt.timestep)
+            contact.c_slip_velocity(sensordata, layout, model.opt.timestep)[0], model.opt.timestep)
         parts.append(Recording(
             feet=sensordata[:, marks_arr][:, :, layout["pos"]],
             slide=slide[:, marks_arr],
