@@ -43,8 +43,11 @@ class GaitError(ValueError):
 class GaitConfig:
     step_length: float = 0.02  # m, trunk advance per straight step
     turn_step_deg: float = 15.0  # deg, trunk rotation per turning step
-    step_time: float = 0.4  # s per step (one swing of one tripod)
+    # s per step (one swing of one tripod): the servos' 4.29 rad/s must carry a swing foot
+    # down a 4 cm flagstone within the lowering quarter (0.4 s left feet hanging in the air)
+    step_time: float = 0.6
     clearance: float = 0.015  # m, swing foot centre above the highest centre height on its path
+    preload: float = 0.003  # m a stance (landing) foot is commanded below its resting height
     height: float = robot.STAND_HEIGHT  # m, trunk centre above the mean ground of the footholds
     # trunk heights tried (offsets from ``height``, m) when a leg has no admissible foothold;
     # the trunk clearance stays within the robot's 15-70 mm (trunk centre 30-85 mm)
@@ -60,6 +63,7 @@ class GaitConfig:
             (0 < self.turn_step_deg <= 30, f"turn_step_deg must be in (0, 30], got {self.turn_step_deg}"),
             (0.1 <= self.step_time <= 2.0, f"step_time must be in [0.1, 2] s, got {self.step_time}"),
             (0 < self.clearance <= 0.05, f"clearance must be in (0, 0.05] m, got {self.clearance}"),
+            (0 <= self.preload <= 0.01, f"preload must be in [0, 0.01] m, got {self.preload}"),
             (0.03 <= self.height <= 0.085, f"height must be in [0.03, 0.085] m, got {self.height}"),
             (len(self.height_offsets) >= 1 and self.height_offsets[0] == 0.0,
              "height_offsets must start with 0 (the nominal height)"),

@@ -235,7 +235,11 @@ def plan_step(state: GaitState, trunk_pos, trunk_quat, joints, command, command_
     centres, meta = terrain
     size = scorer_lib.LOCAL_MAP
     half = size // 2
+    # where the feet stand, by the leg kinematics; a stance foot is held there pressed
+    # ``preload`` into the ground (position servos: a foot commanded onto its resting height
+    # carries load only through the servos' sag, and one that slid off an edge would hang)
     feet = feet_from_joints(trunk_pos, trunk_quat, joints)
+    feet = feet.at[:, 2].add(jnp.where(gait.swinging(state.step), 0.0, -cfg.preload))
     pose0 = jnp.stack([trunk_pos[0], trunk_pos[1], gait.yaw_of(trunk_quat)])
     pose1 = gait.compose(pose0, command)
     pose2 = gait.compose(pose1, command_next)
@@ -286,21 +290,26 @@ def plan_step(state: GaitState, trunk_pos, trunk_quat, joints, command, command_
         options_found.append(a.found)
     chosen_rc = jnp.stack(options_rc)[policy.choice]  # (H, 6, 2) local-map cell
     found = jnp.stack(options_found)[policy.choice]  # (H, 6)
-    # the first trunk height at which every swinging leg has a foothold, else the nominal one
-    all_found = jnp.all(found | ~swing[None], axis=1)
-    h = jnp.where(all_found.any(), jnp.argmax(all_found), 0)
+    # the stance feet stay where they are: each trunk height must keep them reachable at the
+    # step's end (a trunk that rises or sinks out of a stance leg's reach drags its foot)
+    stance_ok = jax.vmap(lambda z: jnp.all(_reachable(pose1, z, feet) | swing))(z_tries)  # (H,)
+    # the first trunk height at which every swinging leg has a foothold and the stance legs
+    # keep theirs; else the first that keeps the stance legs; else the nominal one
+    all_found = jnp.all(found | ~swing[None], axis=1) & stance_ok
+    h = jnp.where(all_found.any(), jnp.argmax(all_found), jnp.where(stance_ok.any(), jnp.argmax(stance_ok), 0))
     local = jnp.where(found[h][:, None], chosen_rc[h], jnp.array([half, half], jnp.int32))
     found_h = found[h] | ~swing
     cell_rc = centre_rc + local - half
     cell_features = K[jnp.arange(6), local[:, 0], local[:, 1]]  # (6, 4)
-    landing = jnp.concatenate([_xy_of(meta, cell_rc), _centre_at(centres, cell_rc)[:, None]], axis=-1)
+    resting = _centre_at(centres, cell_rc)  # the foot centre resting on the chosen cell
+    landing = jnp.concatenate([_xy_of(meta, cell_rc), (resting - cfg.preload)[:, None]], axis=-1)
     target = jnp.where(swing[:, None], landing, feet)
     # clearance: the highest foot-centre height along each swing's straight path
     u = jnp.linspace(0.0, 1.0, SWING_SAMPLES)[:, None, None]
     path = feet[None, :, :2] + u * (target[None, :, :2] - feet[None, :, :2])
     top = jnp.max(_centre_at(centres, _cell_of(meta, path)), axis=0)
-    peak = jnp.maximum(jnp.maximum(top, feet[:, 2]), target[:, 2]) + cfg.clearance
-    ground_after = jnp.mean(target[:, 2]) - robot.FOOT_RADIUS
+    peak = jnp.maximum(jnp.maximum(top, feet[:, 2]), resting) + cfg.clearance
+    ground_after = jnp.mean(jnp.where(swing, resting, feet[:, 2] + cfg.preload)) - robot.FOOT_RADIUS
     z1 = ground_after + cfg.height + offsets[h]
     f_now = _stance_f(pose0, pose1, feet[:, :2])
     new = state.replace(pose0=pose0, pose1=pose1, z0=trunk_pos[2], z1=z1, feet=feet, target=target,
