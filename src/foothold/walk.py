@@ -319,18 +319,22 @@ def plan_step(state: GaitState, trunk_pos, trunk_quat, joints, command, command_
     return new, record
 
 
-def track(state: GaitState, trunk_quat, phase, config: WalkConfig) -> tuple[GaitState, jax.Array]:
+def track(state: GaitState, trunk_pos, trunk_quat, phase, config: WalkConfig) -> tuple[GaitState, jax.Array]:
     """One control tick at ``phase`` in (0, 1] of the step: joint targets (18,) rate-limited to
-    the servo speed; roll/pitch of ``trunk_quat`` fed back."""
+    the servo speed. The stance legs carry the trunk along its commanded path, roll and pitch of
+    ``trunk_quat`` fed back; the swinging legs place their feet in the world from the trunk's
+    measured pose, so a trunk that sags under its load does not drag them over the ground."""
     cfg = config.gait
     swing = gait.swinging(state.step)
     pose = gait.trunk_pose_at(state.pose0, state.pose1, phase)
     z = state.z0 + gait.smooth(phase) * (state.z1 - state.z0)
     swing_feet = gait.swing_point(state.feet, state.target, state.peak, phase)
-    feet = jnp.where(swing[:, None], swing_feet, state.feet)
     tick_dt = config.dt * cfg.control_steps
-    tilt, correction = gait.tilt_correction(state.tilt, gait.roll_pitch_of(trunk_quat), tick_dt, cfg)
-    wanted, _ = gait.leg_targets(feet, jnp.stack([pose[0], pose[1], z]), pose[2], correction)
+    measured_tilt = gait.roll_pitch_of(trunk_quat)
+    tilt, correction = gait.tilt_correction(state.tilt, measured_tilt, tick_dt, cfg)
+    carry, _ = gait.leg_targets(state.feet, jnp.stack([pose[0], pose[1], z]), pose[2], correction)
+    place, _ = gait.leg_targets(swing_feet, trunk_pos, gait.yaw_of(trunk_quat), measured_tilt)
+    wanted = jnp.where(jnp.repeat(swing, 3), place, carry)
     max_step = robot.SERVO_SPEED * tick_dt
     ctrl = state.ctrl + jnp.clip(wanted - state.ctrl, -max_step, max_step)
     return state.replace(tilt=tilt, ctrl=ctrl), ctrl

@@ -140,7 +140,7 @@ def _run_mjx(prepared, batch, config, scorers, impl) -> Walks:
 
             def tick(carry, i):
                 d, st, phys, up = carry
-                st, ctrl = walk.track(st, d.qpos[3:7], (i + 1.0) / ticks, config)
+                st, ctrl = walk.track(st, d.qpos[:3], d.qpos[3:7], (i + 1.0) / ticks, config)
                 d, phys, u = physics(d, phys, ctrl)
                 return (d, st, phys, jnp.minimum(up, u)), d.qpos[:7]
 
@@ -205,7 +205,7 @@ def _run_c(prepared, batch, config, scorers, progress) -> Walks:
                               scorers, config)
 
     plan = jax.jit(jax.vmap(plan_one))
-    track = jax.jit(jax.vmap(functools.partial(walk.track, config=config), in_axes=(0, 0, None)))
+    track = jax.jit(jax.vmap(functools.partial(walk.track, config=config), in_axes=(0, 0, 0, None)))
     held = None
     slide = np.zeros((n_walkers, 6, 3))
     path = np.zeros((n_walkers, 6))
@@ -236,7 +236,8 @@ def _run_c(prepared, batch, config, scorers, progress) -> Walks:
             up = np.ones(n_walkers)
             trunk = []
             for i in range(ticks):
-                state, ctrl = track(state, jnp.asarray(np.nan_to_num(qpos[:, 3:7]), jnp.float32), (i + 1.0) / ticks)
+                measured = jnp.asarray(np.nan_to_num(qpos[:, :7]), jnp.float32)
+                state, ctrl = track(state, measured[:, :3], measured[:, 3:7], (i + 1.0) / ticks)
                 qpos = advance(pool, ctrl, cs)
                 trunk.append(qpos[:, :7].copy())
             state = walk.next_step(state)
