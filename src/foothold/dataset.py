@@ -70,6 +70,23 @@ TRIAL_FIELDS: dict[str, FieldSpec] = {
     "status": FieldSpec("int8", (N_FEET,), "1", f"foothold.status.STATUS: {describe_codes()}"),
 }
 
+# Per-sample arrays of a walking dataset's shards (leading axis: stances of the shard; paper §4.1,
+# first strategy: random footholds while walking on rough terrain). ``trial`` is the walker.
+WALK_FIELDS: dict[str, FieldSpec] = {
+    "trial": FieldSpec("int64", (), "1", "walker (run) index in the walking plan; -1 = padding row"),
+    "step": FieldSpec("int32", (), "1", "gait step of the stance (its foothold was chosen in the step before)"),
+    "leg": FieldSpec("int8", (), "1", "index into foothold.robot.LEGS"),
+    "foothold": FieldSpec("float32", (2,), "m", "world xy of the chosen cell's centre"),
+    "f": FieldSpec("float32", (3,), "m", "desired foot movement during the stance"),
+    "sliding": FieldSpec("float32", (), "m", "sliding at the contact over the stance (foothold.contact)"),
+    "sliding_path": FieldSpec("float32", (), "m", "path length of that sliding"),
+    "slippage": FieldSpec("float32", (), "1", "sliding / |f| (paper §4, SPEC §4)"),
+    "features": FieldSpec("float32", (4,), "m,m,rad,m", "K1, K2, K3 of the cell on the foot surface, K4"),
+    "status": FieldSpec("int8", (), "1", f"foothold.status.STATUS: {describe_codes()}"),
+}
+SCHEMAS = {"primitive_sweep": TRIAL_FIELDS, "walk": WALK_FIELDS}
+ROWS_PER_SAMPLE = {"primitive_sweep": 1 / N_FEET, "walk": 1}  # a trial row holds six feet
+
 # One row per foot sample in load_samples' output.
 SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
     "k1": ("m", "K1 (1): sum of height differences to the 8 neighbours"),
@@ -99,7 +116,10 @@ SAMPLE_FIELDS: dict[str, tuple[str, str]] = {
     "f": ("m", "(N, 3) desired foot movement"),
 }
 
-_FLOAT_RESULT_FIELDS = ("p_start", "p_end", "f", "sliding", "sliding_path", "slippage", "rest_offset", "features")
+_FLOAT_RESULT_FIELDS = {
+    "primitive_sweep": ("p_start", "p_end", "f", "sliding", "sliding_path", "slippage", "rest_offset", "features"),
+    "walk": ("f", "sliding", "sliding_path", "slippage", "features"),
+}
 
 
 class ShardRecord(NamedTuple):
@@ -118,22 +138,31 @@ def shard_name(index: int) -> str:
     return f"shard_{index:05d}.npz"
 
 
-def schema() -> dict[str, dict[str, Any]]:
+def _fields(kind: str) -> Mapping[str, FieldSpec]:
+    if kind not in SCHEMAS:
+        raise DatasetError(f"unknown dataset kind {kind!r}; expected one of {sorted(SCHEMAS)}")
+    return SCHEMAS[kind]
+
+
+def schema(kind: str = "primitive_sweep") -> dict[str, dict[str, Any]]:
     """The manifest's description of the shard fields, with units."""
+    rows = "trials" if kind == "primitive_sweep" else "stances"
     return {
-        name: {"dtype": spec.dtype, "shape": ["trials", *spec.shape], "unit": spec.unit, "doc": spec.doc}
-        for name, spec in TRIAL_FIELDS.items()
+        name: {"dtype": spec.dtype, "shape": [rows, *spec.shape], "unit": spec.unit, "doc": spec.doc}
+        for name, spec in _fields(kind).items()
     }
 
 
-def validate_shard_arrays(arrays: Mapping[str, np.ndarray], n_trials: int) -> dict[str, np.ndarray]:
-    """Checks names, shapes and dtypes against :data:`TRIAL_FIELDS`; returns contiguous copies."""
-    missing = sorted(set(TRIAL_FIELDS) - set(arrays))
-    extra = sorted(set(arrays) - set(TRIAL_FIELDS))
+def validate_shard_arrays(arrays: Mapping[str, np.ndarray], n_trials: int,
+                          fields: Mapping[str, FieldSpec] = TRIAL_FIELDS) -> dict[str, np.ndarray]:
+    """Checks names, shapes and dtypes against ``fields`` (:data:`TRIAL_FIELDS` or
+    :data:`WALK_FIELDS`); returns contiguous copies."""
+    missing = sorted(set(fields) - set(arrays))
+    extra = sorted(set(arrays) - set(fields))
     if missing or extra:
         raise DatasetError(f"shard fields differ from the schema: missing {missing}, unexpected {extra}")
     checked: dict[str, np.ndarray] = {}
-    for name, spec in TRIAL_FIELDS.items():
+    for name, spec in fields.items():
         value = np.asarray(arrays[name])
         want = (n_trials, *spec.shape)
         if value.shape != want:
@@ -161,19 +190,21 @@ def encode_shard(arrays: Mapping[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def nonfinite_samples(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
-    """(T, 6) bool: foot samples with a NaN/Inf in any float result field."""
+def nonfinite_samples(arrays: Mapping[str, np.ndarray], kind: str = "primitive_sweep") -> np.ndarray:
+    """Foot samples ((T, 6) of a sweep, (T,) of a walk) with a NaN/Inf in any float result field."""
     bad = np.zeros(np.asarray(arrays["status"]).shape, dtype=bool)
-    for name in _FLOAT_RESULT_FIELDS:
+    for name in _FLOAT_RESULT_FIELDS[kind]:
         value = np.asarray(arrays[name])
         bad |= ~np.isfinite(value.reshape(*bad.shape, -1)).all(axis=-1)
     return bad
 
 
-def write_shard(run_dir: str | os.PathLike, index: int, arrays: Mapping[str, np.ndarray]) -> ShardRecord:
-    """Validates and atomically writes shard ``index``; returns its manifest record."""
+def write_shard(run_dir: str | os.PathLike, index: int, arrays: Mapping[str, np.ndarray],
+                kind: str = "primitive_sweep") -> ShardRecord:
+    """Validates and atomically writes shard ``index`` of a dataset of ``kind``; returns its
+    manifest record."""
     n_trials = int(np.asarray(arrays["trial"]).shape[0]) if "trial" in arrays else -1
-    checked = validate_shard_arrays(arrays, n_trials)
+    checked = validate_shard_arrays(arrays, n_trials, _fields(kind))
     data = encode_shard(checked)
     name = shard_name(index)
     runs.atomic_write_bytes(Path(run_dir) / name, data)
@@ -186,7 +217,7 @@ def write_shard(run_dir: str | os.PathLike, index: int, arrays: Mapping[str, np.
         n_trials=n_trials,
         n_valid=int(valid.sum()),
         status_counts={str(int(c)): int(n) for c, n in zip(codes, counts)},
-        n_nonfinite=int(nonfinite_samples(checked)[valid].sum()),
+        n_nonfinite=int(nonfinite_samples(checked, kind)[valid].sum()),
     )
 
 
@@ -194,7 +225,8 @@ def file_sha256(path: str | os.PathLike) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def read_shard(run_dir: str | os.PathLike, record: Mapping[str, Any]) -> dict[str, np.ndarray]:
+def read_shard(run_dir: str | os.PathLike, record: Mapping[str, Any],
+               kind: str = "primitive_sweep") -> dict[str, np.ndarray]:
     """Reads one shard after checking its sha256 against the manifest record."""
     path = Path(run_dir) / record["name"]
     if not path.exists():
@@ -205,11 +237,12 @@ def read_shard(run_dir: str | os.PathLike, record: Mapping[str, Any]) -> dict[st
         raise DatasetError(f"shard {path} is corrupt: sha256 {digest} != manifest {record['sha256']}")
     with np.load(io.BytesIO(data), allow_pickle=False) as npz:
         arrays = {name: npz[name] for name in npz.files}
-    return validate_shard_arrays(arrays, int(record["n_trials"]))
+    return validate_shard_arrays(arrays, int(record["n_trials"]), _fields(kind))
 
 
-def summarise_counts(records: list[Mapping[str, Any]]) -> dict[str, Any]:
-    """Totals over shard records: trials, samples, padding rows, status counts, non-finite samples."""
+def summarise_counts(records: list[Mapping[str, Any]], kind: str = "primitive_sweep") -> dict[str, Any]:
+    """Totals over shard records: trials (sweep rows, or stances of a walk), samples, padding
+    rows, status counts, non-finite samples."""
     status: dict[str, int] = {}
     for rec in records:
         for code, n in rec["status_counts"].items():
@@ -217,7 +250,7 @@ def summarise_counts(records: list[Mapping[str, Any]]) -> dict[str, Any]:
     valid = sum(int(r["n_valid"]) for r in records)
     return {
         "trials": valid,
-        "samples": valid * N_FEET,
+        "samples": int(round(valid / ROWS_PER_SAMPLE[kind])),
         "padding_trials": sum(int(r["n_trials"]) - int(r["n_valid"]) for r in records),
         "status": dict(sorted(status.items())),
         "nonfinite_samples": sum(int(r["n_nonfinite"]) for r in records),
@@ -300,5 +333,17 @@ def load_samples(run_dir: str | os.PathLike, *, allow_incomplete: bool = False) 
     records = sorted(manifest.get("shards", []), key=lambda r: int(r["index"]))
     if not records:
         raise DatasetError(f"{run_dir} holds no shards yet")
-    parts = [trials_to_samples(read_shard(run_dir, rec)) for rec in records]
+    kind = manifest.get("kind", "primitive_sweep")
+    flatten = trials_to_samples if kind == "primitive_sweep" else walk_samples
+    parts = [flatten(read_shard(run_dir, rec, kind)) for rec in records]
     return {name: np.concatenate([p[name] for p in parts], axis=0) for name in parts[0]}
+
+
+def walk_samples(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The samples of a walking shard (already one row per stance), padding rows dropped, with
+    the features split into k1..k4 as for a sweep."""
+    valid = np.asarray(arrays["trial"]) >= 0
+    out = {name: np.asarray(value)[valid] for name, value in arrays.items() if name != "features"}
+    features = np.asarray(arrays["features"])[valid]
+    out.update({f"k{j + 1}": features[:, j].copy() for j in range(4)})
+    return out

@@ -302,3 +302,53 @@ def local_map_assessment(heights, cell: float, q, verdict, best_rc, path: str | 
     fig.tight_layout()
     runs.atomic_savefig(fig, path, dpi=120)
     plt.close(fig)
+
+
+# --- walking (paper Fig. 9, Fig. 10) ------------------------------------------------------------
+
+def accumulated_slippage_figure(curves: Mapping[str, np.ndarray], path: str | os.PathLike, *,
+                                steps: int) -> None:
+    """Fig. 9: accumulated slippage against step, mean and standard deviation over the runs of
+    each condition (``curves[c]`` (runs, steps))."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    x = np.arange(1, steps + 1)
+    for name, c in curves.items():
+        c = np.asarray(c)
+        mean, std = c.mean(axis=0), c.std(axis=0)
+        line, = ax.plot(x, mean, label=f"{name} ({mean[-1]:.2f} ± {std[-1]:.2f})")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("step")
+    ax.set_ylabel("sum of slippage (mean over stance feet per step)")
+    ax.set_xlim(0, steps)
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3)
+    ax.set_title("accumulated slippage (mean ± std over runs)")
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=120)
+    plt.close(fig)
+
+
+def trunk_paths_figure(paths: Mapping[str, np.ndarray], desired: np.ndarray, terrain,
+                       path: str | os.PathLike) -> None:
+    """Fig. 10: the trunk's path (x, y) of every run per condition (``paths[c]`` (runs, T, 2),
+    m) over the terrain, with the desired path."""
+    fig, ax = plt.subplots(figsize=(6.4, 6))
+    extent = [v / 100 for v in _terrain_extent_cm(terrain)]
+    ax.imshow(terrain.z * 100, origin="lower", extent=extent, cmap="Greys", alpha=0.55)
+    ax.plot(desired[:, 0], desired[:, 1], "k--", lw=1.2, label="desired path")
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, xy) in enumerate(paths.items()):
+        for r, run in enumerate(np.asarray(xy)):
+            ax.plot(run[:, 0], run[:, 1], color=colors[i % len(colors)], lw=1.0,
+                    label=name if r == 0 else None)
+    ax.plot(*desired[0, :2], "ko", ms=5)
+    ax.annotate("start", desired[0, :2], textcoords="offset points", xytext=(5, 5), fontsize=8)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.set_title("trunk paths (no feedback of the global position)")
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=120)
+    plt.close(fig)

@@ -33,6 +33,7 @@ class Batch(NamedTuple):
     choices: np.ndarray  # (W,) int: walk.Policy choice of each walker
     starts: np.ndarray  # (W, 3) start pose (x, y, yaw)
     commands: np.ndarray  # (W, S, 3) per-step commands (trunk frame)
+    index: np.ndarray | None = None  # (W,) int, the walker's run index: its random key (default 0..W-1)
 
 
 class Walks(NamedTuple):
@@ -60,7 +61,8 @@ def _prepare(batch: Batch, config: walk.WalkConfig, key_seed: int):
     z_range = walk.z_range(batch.terrains)
     model = sim.build_model(shape, cell, origin, config.sim, z_range)
     hfield = sim.hfield_batch(np.stack([t.heights for t in batch.terrains]), z_range)
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(key_seed), i))(jnp.arange(len(batch.choices)))
+    index = np.arange(len(batch.choices)) if batch.index is None else np.asarray(batch.index)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(key_seed), i))(jnp.asarray(index))
     states, qpos0 = [], []
     for w, terrain in enumerate(batch.terrains):
         state, qpos = walk.initial_state(batch.starts[w], terrain, config, keys[w])
