@@ -297,6 +297,64 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- walk (walking experiments, paper §5) -----------------------------------------------------
+
+WALK_PATHS = ("straight", "square")  # foothold.gait.PATHS (tested)
+
+
+def _walk_flags(parser: argparse.ArgumentParser) -> None:
+    """Flags shared by the walking commands: the test terrain, the walk, the runs."""
+    ground = parser.add_mutually_exclusive_group()
+    ground.add_argument("--terrain", default=None, help="terrain PATH.npy (with its .json sidecar)")
+    _config_flags(ground, "foothold.experiments:ExperimentConfig")(
+        "--terrain-seed", "seed of the rough-terrain mock-up walked on", type=int)
+    exp = _config_flags(parser, "foothold.experiments:ExperimentConfig")
+    exp("--terrain-size", "x y (m) of the seeded terrain", type=float, nargs=2)
+    exp("--runs", "runs per strategy (they differ in seed: start pose, random draws)", type=int)
+    walk = _config_flags(parser, "foothold.walk:WalkConfig")
+    walk("--steps", "gait steps per walk", type=int)
+    walk("--path", "straight, or the paper's 1 m square from its centre", choices=WALK_PATHS)
+    walk("--backend", "auto: MJX on a GPU, MuJoCo C otherwise", choices=BACKENDS)
+    walk("--seed", "seed of the runs' start poses and random draws", type=int)
+    parser.add_argument("--step-length", type=float, default=None, help="m per straight step (default the gait's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _experiment_config(args: argparse.Namespace):
+    import dataclasses
+
+    from foothold import experiments, gait, walk
+
+    gait_config = gait.GaitConfig(**({} if args.step_length is None else {"step_length": args.step_length}))
+    walk_config = walk.WalkConfig(gait=gait_config, **_given(args, "steps", "path", "backend", "seed"))
+    given = _given(args, "terrain_seed", "terrain_size", "runs")
+    return dataclasses.replace(experiments.ExperimentConfig(walk=walk_config), **given)
+
+
+@_group
+def _add_walk(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "walk", help="walk the robot over rough terrain with a foothold strategy (paper §5)",
+        description="Tripod-gait walks with nominal, random or learned (scorer.json) footholds; "
+                    "per-stance records, trunk paths, accumulated slippage (PNG) in --out.")
+    parser.add_argument("--strategy", required=True, help="nominal, random or PATH/scorer.json")
+    parser.add_argument("--out", required=True, help="run folder, e.g. runs/walk_random")
+    _walk_flags(parser)
+    parser.set_defaults(func=_cmd_walk)
+
+
+def _cmd_walk(args: argparse.Namespace) -> int:
+    import json
+
+    from foothold import experiments
+
+    config = experiments.WalkRunConfig(experiment=_experiment_config(args), strategy=args.strategy,
+                                       terrain=args.terrain)
+    results = experiments.walk_run(config, args.out, progress=not args.no_progress)
+    print(json.dumps(results["conditions"], indent=1, default=lambda v: None)[:2000])
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="foothold",

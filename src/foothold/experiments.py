@@ -26,7 +26,8 @@ from foothold import gait, runs, walk, walk_sim
 from foothold.status import STATUS
 from foothold.terrain import Terrain, rough_terrain
 
-BUILT_IN = {"flat": 0, "random": 1}  # condition -> walk.Policy choice (nominal on flat ground)
+# built-in conditions: walk.Policy choice and terrain ("flat": flat ground of the test grid)
+BUILT_IN = {"flat": (0, "flat"), "nominal": (0, "test"), "random": (1, "test")}
 
 
 class ExperimentError(ValueError):
@@ -80,6 +81,19 @@ def flat_like(terrain: Terrain) -> Terrain:
     return Terrain(z=np.zeros_like(terrain.z), cell=terrain.cell, origin=terrain.origin)
 
 
+def check_fits(config: ExperimentConfig, terrain: Terrain) -> np.ndarray:
+    """The walk's commands, after checking that every run's planned path keeps the walk's
+    margin from the terrain's edge (walk.WalkError otherwise): nothing is computed before."""
+    cmds = gait.commands(config.walk.path, config.walk.steps, config.walk.gait)
+    z = np.asarray(terrain.z)
+    if not np.isfinite(z).all():
+        raise walk.WalkError("the terrain holds NaN/Inf heights")
+    grid = walk.WalkTerrain(z, z, float(terrain.cell), tuple(map(float, terrain.origin)))
+    for start in run_starts(config, config.runs, config.walk.seed):
+        walk.check_fits(grid, gait.planned_poses(start, cmds), config.walk.margin)
+    return cmds
+
+
 def run_conditions(config: ExperimentConfig, conditions: Sequence[str], scorers: Mapping[str, object],
                    *, terrain: Terrain | None = None, progress: bool = True) -> dict:
     """Walks every condition ``runs`` times on the test terrain (``flat`` on flat ground of the
@@ -88,18 +102,17 @@ def run_conditions(config: ExperimentConfig, conditions: Sequence[str], scorers:
     if unknown:
         raise ExperimentError(f"conditions {unknown} are neither built in ({sorted(BUILT_IN)}) nor given a scorer")
     terrain = test_terrain(config) if terrain is None else terrain
+    cmds = check_fits(config, terrain)
+    starts = run_starts(config, config.runs, config.walk.seed)
     rough = walk.prepare_terrain(terrain)
     flat = walk.prepare_terrain(flat_like(terrain))
-    cmds = gait.commands(config.walk.path, config.walk.steps, config.walk.gait)
-    starts = run_starts(config, config.runs, config.walk.seed)
-    poses = gait.planned_poses(starts[0], cmds)
-    walk.check_fits(rough, poses, config.walk.margin)
     scorer_names = [c for c in conditions if c not in BUILT_IN]
     terrains, choices, all_starts = [], [], []
     for c in conditions:
         for r in range(config.runs):
-            terrains.append(flat if c == "flat" else rough)
-            choices.append(BUILT_IN[c] if c in BUILT_IN else 2 + scorer_names.index(c))
+            choice, ground = BUILT_IN.get(c, (2 + scorer_names.index(c) if c in scorer_names else -1, "test"))
+            terrains.append(flat if ground == "flat" else rough)
+            choices.append(choice)
             all_starts.append(starts[r])
     n = len(choices)
     batch = walk_sim.Batch(terrains=tuple(terrains), choices=np.array(choices), starts=np.stack(all_starts),
@@ -152,3 +165,45 @@ def write_results(results: dict, out: Path, terrain: Terrain, *, conditions: Seq
                 for j, c in enumerate(conditions)}
     plots.trunk_paths_figure(trunk_xy, results["_desired"][:, :2], terrain, paths[1])
     return paths
+
+
+# --- the walk stage: one strategy, several runs ------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class WalkRunConfig:
+    experiment: ExperimentConfig = dataclasses.field(default_factory=ExperimentConfig)
+    strategy: str = "nominal"  # nominal, random, or a scorer.json of foothold fit
+    terrain: str | None = None  # a terrain .npy (with its sidecar) instead of the seeded one
+
+    def __post_init__(self):
+        if not isinstance(self.experiment, ExperimentConfig):
+            raise ExperimentError("experiment must be an ExperimentConfig")
+        if self.strategy not in ("nominal", "random") and not self.strategy.endswith(".json"):
+            raise ExperimentError(f"strategy must be nominal, random or a scorer .json file, got {self.strategy!r}")
+
+
+def load_strategy(strategy: str) -> tuple[str, dict]:
+    """(condition name, scorers) of a strategy: a built-in name or a scorer file."""
+    if strategy in ("nominal", "random"):
+        return strategy, {}
+    from foothold.scorer import Scorer
+
+    path = Path(strategy)
+    if not path.is_file():
+        raise ExperimentError(f"scorer file {path} not found")
+    return "scorer", {"scorer": Scorer.load(path)}
+
+
+def walk_run(config: WalkRunConfig, out, *, progress: bool = True) -> dict:
+    """``foothold walk``: ``runs`` walks with one strategy -> results.json, stances.npz,
+    trunk.npz, the accumulated slippage and the trunk paths (PNG) in run folder ``out``."""
+    from foothold.terrain import load_terrain
+
+    name, scorers = load_strategy(config.strategy)  # a bad scorer file fails before any work
+    terrain = load_terrain(config.terrain) if config.terrain else test_terrain(config.experiment)
+    check_fits(config.experiment, terrain)
+    out = runs.prepare_run(out, config, kind="walk")
+    results = run_conditions(config.experiment, [name], scorers, terrain=terrain, progress=progress)
+    results["strategy"] = config.strategy
+    write_results(results, out, terrain, conditions=[name])
+    return {k: v for k, v in results.items() if not k.startswith("_")}
