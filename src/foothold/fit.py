@@ -67,7 +67,8 @@ def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = Tr
     scorer.save(out / "scorer.json")
     runs.atomic_write_npz(out / "pf.npz", centers=pf.centers, mean=pf.mean, count=pf.count,
                           index=pf.index, **{f"edges_{j}": e for j, e in enumerate(pf.edges)})
-    report = {"surface": surface.metadata, "q_threshold": threshold, "features": list(config.features)}
+    report = {"surface": surface.metadata, "q_threshold": threshold, "features": list(config.features),
+              "mean_p_by_class": mean_p_by_class(scorer, samples)}
     if "kind" in samples and "height" in samples:
         report["primitive_ranking"] = primitive_ranking(scorer, samples)
     runs.atomic_write_json(out / "fit.json", report)
@@ -98,3 +99,20 @@ def primitive_ranking(scorer: Scorer, samples, *, flat_k2: float = 1e-4) -> dict
     present = all(name in means for name in worse + better)
     holds = present and min(means[w]["mean_p"] for w in worse) > max(means[b]["mean_p"] for b in better)
     return {"mean_p": means, "worse": list(worse), "better": list(better), "holds": bool(holds)}
+
+
+def mean_p_by_class(scorer: Scorer, samples) -> dict:
+    """Mean learned P over the ok samples of each terrain class (``foothold.labels.classify`` on
+    the K1..K3 the scorer reads), with the samples' own mean slippage beside it; ``order`` says
+    whether P ranks concave <= flat < convex, the paper's ranking."""
+    from foothold import labels
+
+    K, r = samples_matrix(samples, FEATURES)
+    cls = labels.classify(K[:, 0], K[:, 1], K[:, 2])
+    p = scorer.surface.predict(K[:, list(scorer.feature_columns)])
+    out = {c: {"mean_p": float(p[cls == c].mean()), "mean_slippage": float(r[cls == c].mean()),
+               "n": int((cls == c).sum())} for c in labels.CLASSES if (cls == c).any()}
+    if all(c in out for c in ("concave", "flat", "convex")):
+        out["order"] = {"concave <= flat": out["concave"]["mean_p"] <= out["flat"]["mean_p"],
+                        "flat < convex": out["flat"]["mean_p"] < out["convex"]["mean_p"]}
+    return out

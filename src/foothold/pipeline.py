@@ -79,7 +79,7 @@ def preset(name: str) -> PipelineConfig:
 def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False,
                  progress: bool = True) -> dict[str, Any]:
     """Runs every stage into ``out``/{terrain,sweep,fit,score}; returns the summary."""
-    from foothold import collect, fit, score, terrain_report
+    from foothold import collect, fit, score, scorer, terrain_report
     from foothold.terrain import load_terrain
 
     config = preset(config) if isinstance(config, str) else config
@@ -118,6 +118,11 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
     fit_report = json.loads((root / "fit" / "fit.json").read_text())
     manifest = json.loads((sweep_dir / "manifest.json").read_text())
     local = json.loads((root / "score" / "local_map.json").read_text())
+    labels = json.loads((sweep_dir / "labels.json").read_text())
+    fitted = scorer.Scorer.load(root / "fit" / "scorer.json")
+    support = {"terrain": score.terrain_unknown_fraction(fitted, terrain, config.f),
+               "straight_walk_local_maps": score.walk_map_report(fitted, terrain)}
+    runs.atomic_write_json(root / "score" / "support.json", support)
     summary = {
         "preset_sweep": config.sweep,
         "trials": manifest.get("n_trials"),
@@ -126,6 +131,15 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
         "fit": {k: fit_report["surface"].get(k) for k in ("strategy", "n_genes", "train_mae", "heldout_mae",
                                                     "n_pf_points")},
         "primitive_ranking_holds": fit_report.get("primitive_ranking", {}).get("holds"),
+        "mean_p_by_class": fit_report.get("mean_p_by_class"),
+        # what the labels say (foothold.labels): slippage by class, feet standing on their cells
+        "labels": {k: labels[k] for k in ("status", "slippage_by_class", "rest")},
+        # cells the scorer cannot judge, on the terrain and on a straight walk's local maps, and
+        # how often the distance term leaves the foot on its expected cell (k = 8)
+        "unknown_fraction_terrain": support["terrain"]["unknown_fraction"],
+        "unknown_fraction_walk_maps": support["straight_walk_local_maps"]["unknown_fraction"],
+        "min_p_admissible": support["terrain"]["min_p_admissible"],
+        "walk_maps": support["straight_walk_local_maps"],
         "local_map": {k: local.get(k) for k in ("leg", "best_xy", "best_q", "verdict_counts")},
         "seconds": timings,
         "figures": sorted(str(p.relative_to(root)) for p in root.rglob("*.png")),

@@ -86,3 +86,71 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.asarray(array))
     return buf.getvalue()
+
+
+def walk_map_report(scorer: Scorer, terrain, *, margin: float = 0.25) -> dict:
+    """What the scorer sees on a straight walk across ``terrain`` (along +x through its centre,
+    the flat-terrain gait's expected footholds, no physics): over the local maps of every
+    swinging leg, the share of cells that are unknown (outside the learned bounds or far from
+    every pf point), how often the chosen cell is the map's centre (distance dominating the
+    choice, k = ``scorer.config.k``), and the spread of P and of k K4 over a map's admissible
+    cells."""
+    import jax
+    import jax.numpy as jnp
+
+    from foothold import gait, walk
+
+    prepared = walk.prepare_terrain(terrain)
+    config = gait.GaitConfig()
+    x0, x1, _, _ = terrain.extent
+    n_steps = int((x1 - x0 - 2 * margin) / config.step_length)
+    if n_steps < 3:
+        raise ScorerFormatError(f"the terrain is too short for a walk with {margin} m margins")
+    cmds = gait.straight_commands(n_steps, config)
+    poses = gait.planned_poses([x0 + margin, terrain.center[1], 0.0], cmds)
+    centres = jnp.asarray(prepared.centres)
+    meta = (prepared.origin, prepared.cell)
+    n = LOCAL_MAP
+
+    def one(k):
+        pose1, pose2 = jnp.asarray(poses)[k + 1], jnp.asarray(poses)[k + 2]
+        maps = walk.local_maps(centres, meta, pose1, pose2, gait.expected_footholds(pose1, jnp.asarray(cmds[0])))
+        ground = walk._centre_at(centres, maps.centre_rc) - walk.robot.FOOT_RADIUS
+        admissible = maps.admissible(pose1, pose2, jnp.mean(ground) + config.height)
+        return maps.K123, maps.k4, admissible, gait.swinging(k)
+
+    K, k4, admissible, swing = jax.jit(jax.vmap(one))(jnp.arange(n_steps - 1))
+    K, admissible = np.asarray(K)[np.asarray(swing)], np.asarray(admissible)[np.asarray(swing)]
+    a = scorer.select(K, np.asarray(k4[0]), admissible)
+    unknown = a.verdict == EXCLUSION["unknown"]
+    reachable = a.verdict != EXCLUSION["unreachable"]
+    p = a.q - scorer.config.k * np.asarray(k4[0])  # the support part of Q
+    ok = a.verdict == EXCLUSION["ok"]
+    spread_p = [np.ptp(p[i][ok[i]]) for i in range(len(p)) if ok[i].sum() > 1]
+    spread_k4 = [np.ptp((scorer.config.k * np.asarray(k4[0]))[ok[i]]) for i in range(len(p)) if ok[i].sum() > 1]
+    centre = (a.best_rc[:, 0] == n // 2) & (a.best_rc[:, 1] == n // 2) & a.found
+    return {
+        "maps": int(len(a.q)), "steps": n_steps, "k": scorer.config.k,
+        "unknown_fraction": float(unknown.mean()),
+        "unknown_fraction_of_reachable": float(unknown.sum() / max(reachable.sum(), 1)),
+        "no_admissible_cell": int((~a.found).sum()),
+        "chosen_centre_fraction": float(centre.sum() / max(a.found.sum(), 1)),
+        "median_spread_p": float(np.median(spread_p)) if spread_p else None,
+        "median_spread_k_k4": float(np.median(spread_k4)) if spread_k4 else None,
+        "min_p_admissible": float(p[ok].min()) if ok.any() else None,
+    }
+
+
+def terrain_unknown_fraction(scorer: Scorer, terrain, f=(-0.04, 0.0, 0.0)) -> dict:
+    """Whole-terrain verdicts (every cell judged as a nominal foothold, K4 = 0): the share of
+    unknown cells and the lowest P of an admissible one."""
+    from foothold import features
+
+    surface = np.asarray(scorer.heights_for_features(terrain.z, terrain.cell))
+    K = np.stack([np.asarray(m) for m in features.feature_maps(surface, terrain.cell, np.asarray(f))], axis=-1)
+    a = scorer.select(K[None], np.zeros(terrain.z.shape))
+    ok = a.verdict[0] == EXCLUSION["ok"]
+    return {"unknown_fraction": float(np.mean(a.verdict[0] == EXCLUSION["unknown"])),
+            "weak_fraction": float(np.mean(a.verdict[0] == EXCLUSION["weak"])),
+            "min_p_admissible": float(a.q[0][ok].min()) if ok.any() else None,
+            "negative_p_admissible": int((a.q[0][ok] < 0).sum())}

@@ -221,6 +221,38 @@ def feet_from_joints(trunk_pos, trunk_quat, joints):
     return trunk_pos + local @ rot.T
 
 
+class LocalMaps(NamedTuple):
+    """The 15 x 15 local maps of the six legs around their expected footholds."""
+
+    K123: jax.Array  # (6, n, n, 3) K1..K3 on the foot surface, with f of the coming stance
+    k4: jax.Array  # (n, n) m
+    centre_rc: jax.Array  # (6, 2) grid cell of each map's centre (the expected foothold)
+    points: jax.Array  # (6, n, n, 3) world foot-centre point resting on each cell
+    inside: jax.Array  # (6, n, n) bool: the cell lies on the terrain grid
+
+    def admissible(self, pose1, pose2, z):
+        """(6, n, n): cells a leg reaches at landing (trunk at planar pose1, height z) and at
+        the end of its stance (pose2), on the grid."""
+        return _reachable(pose1, z, self.points) & _reachable(pose2, z, self.points) & self.inside
+
+
+def local_maps(centres, meta, pose1, pose2, expected) -> LocalMaps:
+    """Local maps for feet landing at ``expected`` (6, 2) with the trunk at pose1, which then
+    stand while it goes to pose2: their K1..K3 on the foot surface (``centres`` - r) with K3 for
+    that stance's movement f, K4, the cells' resting points."""
+    size = scorer_lib.LOCAL_MAP
+    half = size // 2
+    centre_rc = _cell_of(meta, expected)
+    window = scorer_lib.window_rc(centre_rc, size)  # (6, n, n, 2)
+    points = jnp.concatenate([_xy_of(meta, window), _centre_at(centres, window)[..., None]], axis=-1)
+    f_next = _stance_f(pose1, pose2, expected)
+    heading = jnp.concatenate([-jnp.stack([jnp.cos(pose1[2]), jnp.sin(pose1[2])]), jnp.zeros(1)])
+    f_dir = jnp.where(jnp.linalg.norm(f_next, axis=-1, keepdims=True) > 1e-9, f_next, heading[None])
+    K123 = scorer_lib.window_features(centres - robot.FOOT_RADIUS, meta[1], centre_rc, f_dir, size)
+    k4 = features.k4_map((size, size), meta[1], (half, half))
+    return LocalMaps(K123, k4, centre_rc, points, _on_grid(centres, window))
+
+
 def plan_step(state: GaitState, trunk_pos, trunk_quat, joints, command, command_next, terrain, policy: Policy,
               scorers: tuple, config: WalkConfig) -> tuple[GaitState, StepRecord]:
     """Start of a gait step: the measured trunk pose and joint angles, this step's command and
@@ -244,29 +276,15 @@ def plan_step(state: GaitState, trunk_pos, trunk_quat, joints, command, command_
     pose1 = gait.compose(pose0, command)
     pose2 = gait.compose(pose1, command_next)
     swing = gait.swinging(state.step)
-    expected = gait.expected_footholds(pose1, command_next)  # (6, 2)
-    centre_rc = _cell_of(meta, expected)
-    window = scorer_lib.window_rc(centre_rc, size)  # (6, n, n, 2)
-    window_xy = _xy_of(meta, window)
-    window_z = _centre_at(centres, window)  # foot-centre heights, m
-    points = jnp.concatenate([window_xy, window_z[..., None]], axis=-1)
-    inside = _on_grid(centres, window)
-    # the feet that land now stand through the next step: f of that stance, K3 from it
-    f_next = _stance_f(pose1, pose2, expected)
-    f_dir = jnp.where(jnp.linalg.norm(f_next, axis=-1, keepdims=True) > 1e-9, f_next,
-                      jnp.concatenate([-jnp.stack([jnp.cos(pose1[2]), jnp.sin(pose1[2])]), jnp.zeros(1)])[None])
-    surface = centres - robot.FOOT_RADIUS
-    K123 = scorer_lib.window_features(surface, meta[1], centre_rc, f_dir, size)  # (6, n, n, 3)
-    k4 = features.k4_map((size, size), meta[1], (half, half))
+    maps = local_maps(centres, meta, pose1, pose2, gait.expected_footholds(pose1, command_next))
+    K123, k4, centre_rc = maps.K123, maps.k4, maps.centre_rc
     K = jnp.concatenate([K123, jnp.broadcast_to(k4[..., None], K123.shape[:-1] + (1,))], axis=-1)
 
     # ground under the stance feet and under the expected footholds: the trunk height reference
     stance_ground = jnp.where(swing, _centre_at(centres, centre_rc), feet[:, 2]) - robot.FOOT_RADIUS
-    base_z = jnp.mean(stance_ground) + cfg.height
     offsets = jnp.asarray(cfg.height_offsets, jnp.float32)
-    z_tries = base_z + offsets  # (H,)
-    reach = jax.vmap(lambda z: _reachable(pose1, z, points) & _reachable(pose2, z, points))(z_tries)
-    admissible = reach & inside[None]  # (H, 6, n, n)
+    z_tries = jnp.mean(stance_ground) + cfg.height + offsets  # (H,)
+    admissible = jax.vmap(lambda z: maps.admissible(pose1, pose2, z))(z_tries)  # (H, 6, n, n)
 
     key, k_random = jax.random.split(state.key)
     centre_flat = half * size + half
