@@ -1,9 +1,10 @@
 """Physics acceptance numbers of the stance trial (docs/design/physics.md; brief criteria a, b, c).
 
-(a) no-motion creep: the trial protocol with step_length = 0 -> median foot displacement (mm)
-    over a primitive sweep sample; spread of slippage under motion between footholds
-    (p90 - p10 of |p_end - p_start|, mm) over the same sample; ratio must be >= 5.
-(b) slippage / |f| by terrain class: peaks, edges and slopes facing away from f vs holes, flat.
+(a) no-motion creep: the trial protocol with step_length = 0 -> median sliding at the contact
+    (mm) over a primitive sweep sample; spread of the sliding under motion between footholds
+    (p90 - p10, mm) over the same sample; ratio must be >= 5.
+(b) slippage / |f| by terrain class (foothold.labels: flat, concave, convex, slopes into /
+    away from f, from K1..K3 on the foot surface; and the same classes by the terrain's own K).
 (c) --mjx: MJX vs MuJoCo C on the first --mjx-trials (64) trials: Spearman rho, median
     |difference|, MJX blow-ups (flagged fell), per primitive height.
 
@@ -22,9 +23,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from _common import classify, override_text, parse_overrides, sweep_sample  # noqa: E402
+from _common import override_text, parse_overrides, sweep_sample  # noqa: E402
 
-from foothold import trials  # noqa: E402
+from foothold import labels, trials  # noqa: E402
 from foothold.runs import atomic_write_json  # noqa: E402
 from foothold.status import STATUS  # noqa: E402
 
@@ -57,8 +58,8 @@ def main(argv=None):
     still = trials.run_trials(batch, dataclasses.replace(config, step_length=0.0))
     wall = time.perf_counter() - t0
     ok = (moving.status == 0) & (still.status == 0)
-    disp_moving = np.linalg.norm(moving.p_end - moving.p_start, axis=-1)[ok] * 1e3  # mm
-    creep = np.linalg.norm(still.p_end - still.p_start, axis=-1)[ok] * 1e3
+    disp_moving = moving.sliding[ok] * 1e3  # mm, sliding at the contact
+    creep = still.sliding[ok] * 1e3
     p10, p90 = np.percentile(disp_moving, [10, 90])
     report = {
         "config": dataclasses.asdict(config), "trials": args.trials, "seed": args.seed, "feet_ok": int(ok.sum()),
@@ -73,11 +74,11 @@ def main(argv=None):
         return {c: {"n": int(((cls == c) & ok).sum()),
                     "median": float(np.median(moving.slippage[(cls == c) & ok])),
                     "p90": float(np.percentile(moving.slippage[(cls == c) & ok], 90))}
-                for c in ("flat", "hole", "deep depression", "slope into", "slope away", "peak/edge")
-                if ((cls == c) & ok).any()}
+                for c in labels.CLASSES if ((cls == c) & ok).any()}
 
-    report["b_slippage_by_class"] = by_class(classify(variants, moving))
-    report["b_slippage_by_class_unsplit"] = by_class(classify(variants, moving, split_deep=False))
+    report["b_slippage_by_class"] = by_class(labels.classify(*(moving.features[..., j] for j in range(3))))
+    report["b_slippage_by_terrain_class"] = by_class(
+        labels.classify(*(moving.terrain_features[..., j] for j in range(3))))
     kinds = np.array([v[0] for v in variants])
     report["b_slippage_by_kind"] = {
         k: {"median": float(np.median(moving.slippage[kinds == k][ok[kinds == k]])),
