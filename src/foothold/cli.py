@@ -167,19 +167,25 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     prim.add_argument("--max-shards", type=int, default=None,
                       help="compute at most this many new shards, then stop (resumable)")
     prim.add_argument("--no-progress", action="store_true", help="no progress bar")
+    prim.add_argument("--renders", action="store_true",
+                      help="at the end, close-ups of a few feet per class into OUT/renders/ "
+                           "(as `foothold render trials`; needs --backend c)")
     prim.set_defaults(func=_cmd_collect_primitives)
 
 
 def _cmd_collect_primitives(args: argparse.Namespace) -> int:
     import dataclasses
 
+    if args.renders:
+        _headless_gl()
     from foothold import collect
 
     config = collect.preset(args.preset)
     if args.seed is not None:
         config = dataclasses.replace(config, seed=args.seed)
     out = collect.collect_primitives(config, args.out, resume=args.resume, max_shards=args.max_shards,
-                                     progress=not args.no_progress, **_given(args, "backend"))
+                                     progress=not args.no_progress, renders=args.renders,
+                                     **_given(args, "backend"))
     print(out)
     return 0
 
@@ -294,6 +300,43 @@ def _cmd_run(args: argparse.Namespace) -> int:
     config = dataclasses.replace(pipeline.preset(args.preset), **_given(args, "backend", "features", "terrain"))
     summary = pipeline.run_pipeline(config, args.out, resume=args.resume)
     print(json.dumps(summary, indent=2))
+    return 0
+
+
+# --- render -------------------------------------------------------------------------------
+
+def _headless_gl() -> None:
+    """MuJoCo picks its OpenGL platform once, at ``import mujoco``: EGL (offscreen, no display
+    needed) unless MUJOCO_GL names another or a display exists. Call before importing a stage."""
+    import os
+
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@_group
+def _add_render(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("render", help="offscreen pictures of the simulation (MuJoCo Renderer, EGL)")
+    what = parser.add_subparsers(dest="what", metavar="WHAT")
+    what.required = True
+    feet = what.add_parser(
+        "trials", help="close-ups of a sweep's feet per class at the start and end of their loaded phase",
+        description="Picks feet of each class (flat, concave, convex, slopes) and group (hole bowl, "
+                    "foot of the step, peak tip) of a MuJoCo C sweep, re-simulates their trials "
+                    "(checking the dataset's foot positions) and writes one PNG per group plus index.json.")
+    feet.add_argument("--data", required=True, help="sweep run folder made with --backend c, e.g. runs/sweep_paper")
+    feet.add_argument("--out", required=True, help="output folder, e.g. runs/sweep_paper/renders")
+    _config_flags(feet, "foothold.trial_renders:render_trial_feet")(
+        "--per-class", "feet per class or group, at evenly spaced quantiles of slippage", type=int)
+    feet.set_defaults(func=_cmd_render_trials)
+
+
+def _cmd_render_trials(args: argparse.Namespace) -> int:
+    _headless_gl()
+    from foothold import trial_renders
+
+    for path in trial_renders.render_trial_feet(args.data, args.out, **_given(args, "per_class")):
+        print(path)
     return 0
 
 

@@ -280,13 +280,16 @@ def collect_primitives(
     progress: bool = True,
     run_batch: RunBatch | None = None,
     figures: bool = True,
+    renders: bool = False,
 ) -> Path:
     """Runs (or resumes) the primitive sweep into run folder ``out``; returns the folder.
 
     ``max_shards`` computes at most that many new shards in this call (the sweep stays
     resumable); ``run_batch`` replaces ``trials.run_trials`` (tests inject faults through it).
     When the last shard is written the manifest is marked complete and the sweep pictures
-    (slippage over (K1, K2), slippage by primitive and height) go into the folder.
+    (slippage over (K1, K2), slippage by primitive and height) go into the folder; with
+    ``renders``, also close-ups of a few feet per class (``foothold.trial_renders``) into
+    ``out/renders/``, which re-simulate in MuJoCo C and so need a MuJoCo C sweep.
     """
     config = preset(config) if isinstance(config, str) else config
     if not isinstance(config, SweepConfig):
@@ -295,6 +298,13 @@ def collect_primitives(
         raise SweepConfigError(f"max_shards must be >= 0, got {max_shards}")
     deterministic_xla = request_deterministic_xla()  # before resolve_backend starts JAX
     config = resolve_backend(config, backend)
+    if renders:  # before the sweep, not after it
+        if config.trial.backend != "c":
+            raise SweepConfigError(f"renders re-simulate feet in MuJoCo C and need a MuJoCo C sweep "
+                                   f"(backend 'c'); this one runs on {config.trial.backend!r}")
+        from foothold import render
+
+        render.check_gl()
     plan = plan_sweep(config)  # host-side, before any compilation
     out = runs.prepare_run(out, config, kind="sweep", resume=resume, refuse_rerun=True)
     run_batch = run_batch or trials.run_trials
@@ -349,6 +359,10 @@ def collect_primitives(
     dataset.write_manifest(out, manifest)
     if manifest["complete"] and figures:
         write_figures(out)
+    if manifest["complete"] and renders:
+        from foothold import trial_renders
+
+        trial_renders.render_trial_feet(out, out / "renders")
     return out
 
 

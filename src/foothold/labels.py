@@ -60,15 +60,20 @@ def class_table(samples: Mapping[str, np.ndarray], *, on: str = "foot surface") 
     return table
 
 
+def rest_groups(samples: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The feet of the rest table, by terrain K1: name -> boolean mask over the samples."""
+    kind, tk1 = samples["kind"], samples["terrain_k1"]
+    return {"hole bowl (hole, terrain K1 < -0.5 cm)": (kind == PRIMITIVES.index("hole")) & (tk1 < -CURVED_K1),
+            "foot of the step (step, terrain K1 < -0.5 cm)": (kind == PRIMITIVES.index("step")) & (tk1 < -CURVED_K1),
+            "peak tip (peak, terrain K1 > 0.5 cm)": (kind == PRIMITIVES.index("peak")) & (tk1 > CURVED_K1)}
+
+
 def rest_table(samples: Mapping[str, np.ndarray]) -> dict[str, dict]:
     """Per group of feet (hole bowl, foot of the step, peak tip: by terrain K1), how far the
     foot centre stands above its cell's terrain height + radius and above its target when its
     loaded phase starts (mm), the fraction within ON_CELL of each, the slippage (all / on
     the cell / above it, by the target measure) and the off_cell count."""
-    kind, tk1 = samples["kind"], samples["terrain_k1"]
-    groups = {"hole bowl (hole, terrain K1 < -0.5 cm)": (kind == PRIMITIVES.index("hole")) & (tk1 < -CURVED_K1),
-              "foot of the step (step, terrain K1 < -0.5 cm)": (kind == PRIMITIVES.index("step")) & (tk1 < -CURVED_K1),
-              "peak tip (peak, terrain K1 > 0.5 cm)": (kind == PRIMITIVES.index("peak")) & (tk1 > CURVED_K1)}
+    groups = rest_groups(samples)
     z = samples["p_start"][:, 2]
     above_cell = z - (samples["cell_height"] + robot.FOOT_RADIUS)
     above_target = z - samples["target"][:, 2]
