@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import os
 
-import jax
-import numpy as np
-import pytest
+# MuJoCo picks its OpenGL platform once, when mujoco is first imported: EGL renders offscreen
+# without a display (tests/test_render.py); a desktop session keeps its own choice.
+if not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 # Compiled MJX programs take 14-45 s each on a 2-core CPU; the persistent cache lets a second
 # test run (and CI on a machine that ran the tests before) skip most of that.

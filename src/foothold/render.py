@@ -110,8 +110,9 @@ def scene_spec(spec: mujoco.MjSpec, *, hfield: str = "terrain", geom: str = "ter
     material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = TERRAIN_TEXTURE
     spec.geom(geom).material = TERRAIN_TEXTURE
     spec.geom(geom).rgba = [1, 1, 1, 1]  # a geom colour would tint the texture
-    for light in spec.lights:  # the scene's own lights (the robot's overhead lamp) dimmed
+    for light in spec.lights:  # the scene's own lights (the robot's overhead lamp): dim, no shadows
         light.diffuse = [0.15, 0.15, 0.15]
+        light.castshadow = False
     spec.worldbody.add_light(name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
                              pos=[0, 0, 1], dir=_unit([0.45, 0.3, -0.84]), castshadow=True,
                              diffuse=[0.55, 0.55, 0.53], specular=[0.1, 0.1, 0.1])
@@ -494,7 +495,7 @@ def render_trajectory(model: mujoco.MjModel, hfield_data: np.ndarray, qpos: np.n
     if markers_per_frame is not None and len(markers_per_frame) != qpos.shape[0]:
         raise RenderError(f"markers_per_frame has {len(markers_per_frame)} entries for {qpos.shape[0]} frames")
     frames = []
-    with SceneRenderer(model, width, height) as renderer:
+    with SceneRenderer(model, width, height, shadow_radius=0.6 * distance) as renderer:
         renderer.set_terrain(hfield_data)
         for t, q in enumerate(qpos):
             camera = Camera(tuple(q[:3]), distance, azimuth, elevation)

@@ -36,7 +36,7 @@ from foothold.status import STATUS
 REPLAY_TOLERANCE = 1e-6  # m: re-simulated foot centres vs the dataset's (float32-stored, ~1e-8)
 FRAME = (420, 340)  # px, one close-up (width, height)
 CLOSE_UP = 0.085  # m, camera distance to the looked-at point
-ELEVATION = -35.0  # deg
+ELEVATION = -40.0  # deg
 MEASURED = (STATUS["ok"], STATUS["off_cell"])  # feet that stood and were measured
 
 
