@@ -90,14 +90,15 @@ def _make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Ren
 
 def scene_spec(spec: mujoco.MjSpec, *, hfield: str = "terrain", geom: str = "terrain",
                feet: Sequence[str] = tuple(f"{leg}_foot" for leg in robot.LEGS),
-               texels_per_cell: int | None = None) -> mujoco.MjSpec:
+               see_through: Sequence[str] = (), texels_per_cell: int | None = None) -> mujoco.MjSpec:
     """Adds what pictures need to a physics scene spec, in place, and returns it: a texture on
     height field ``hfield`` (drawn by geom ``geom``) that :class:`SceneRenderer` colours by cell
-    height, a shadow-casting sun, translucent ``feet`` and a larger offscreen buffer. Nothing
-    here changes the physics; the model keeps the same qpos layout.
+    height, a shadow-casting sun, translucent ``feet`` (markers inside stay visible), geoms
+    ``see_through`` made faint (alpha 0.3: the tibias in close-ups of their feet) and a larger
+    offscreen buffer. Nothing here changes the physics; the model keeps the same qpos layout.
 
     ``texels_per_cell``: texture resolution (default: 8 up to 4096 texels a side; cell
-    borders are drawn from 4 up)."""
+    borders are drawn from 4 up, so pass 2 for overviews of large terrains)."""
     field = spec.hfield(hfield)
     if field is None or spec.geom(geom) is None:
         raise RenderError(f"the spec has no height field {hfield!r} drawn by geom {geom!r}")
@@ -126,6 +127,10 @@ def scene_spec(spec: mujoco.MjSpec, *, hfield: str = "terrain", geom: str = "ter
     for name in feet:
         if (foot := spec.geom(name)) is not None:
             foot.rgba = list(FOOT_RGBA)
+    for name in see_through:
+        if (link := spec.geom(name)) is None:
+            raise RenderError(f"the spec has no geom {name!r} to make see-through")
+        link.rgba = [*list(link.rgba)[:3], 0.3]
     spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
                      builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, rgb1=[0.62, 0.7, 0.8],
                      rgb2=[0.95, 0.95, 0.95], width=64, height=64)
@@ -133,13 +138,15 @@ def scene_spec(spec: mujoco.MjSpec, *, hfield: str = "terrain", geom: str = "ter
 
 
 def scene_model(world_shape: tuple[int, int], cell: float, origin: tuple[float, float],
-                sim_config=None) -> mujoco.MjModel:
+                sim_config=None, **options) -> mujoco.MjModel:
     """The render twin of ``foothold.sim.build_model(world_shape, cell, origin, sim_config)``:
-    the same robot and height field (qpos carry over) with :func:`scene_spec`'s additions."""
+    the same robot and height field (qpos carry over) with :func:`scene_spec`'s additions
+    (``options``: its keywords)."""
     from foothold import sim
 
     config = sim.SimConfig() if sim_config is None else sim_config
-    return scene_spec(sim.build_spec(tuple(world_shape), float(cell), tuple(origin), config)).compile()
+    spec = sim.build_spec(tuple(world_shape), float(cell), tuple(origin), config)
+    return scene_spec(spec, **options).compile()
 
 
 def _unit(v) -> list[float]:

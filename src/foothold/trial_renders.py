@@ -183,13 +183,15 @@ def slug(name: str) -> str:
 
 
 def foot_camera(samples: Mapping[str, np.ndarray], row: int) -> render.Camera:
-    """Close-up of one foot, looking inwards from outside the robot (the leg stays behind the
-    foot), at the middle of its target and where it rested."""
-    target, rest = samples["target"][row].astype(np.float64), samples["p_start"][row].astype(np.float64)
+    """Close-up of one foot, looking inwards from outside the robot, at the middle of its
+    target and where it stood at the start and the end of its loaded phase, backed off as far
+    as those lie apart (all three in view)."""
+    points = np.stack([samples[k][row] for k in ("target", "p_start", "p_end")]).astype(np.float64)
+    centre = (points.min(axis=0) + points.max(axis=0)) / 2
+    spread = float(np.linalg.norm(points - centre, axis=1).max())
     nominal = robot.NOMINAL_XY[int(samples["leg"][row])]
     azimuth = float(np.degrees(np.arctan2(-nominal[1], -nominal[0])))
-    apart = float(np.linalg.norm(rest - target))
-    return render.Camera(tuple((target + rest) / 2), CLOSE_UP + 1.5 * apart, azimuth, ELEVATION)
+    return render.Camera(tuple(centre), CLOSE_UP + 2.5 * spread, azimuth, ELEVATION)
 
 
 def foot_markers(samples: Mapping[str, np.ndarray], row: int, *, at_end: bool) -> list[render.Marker]:
@@ -213,7 +215,7 @@ def caption(samples: Mapping[str, np.ndarray], row: int) -> str:
     codes = {v: k for k, v in STATUS.items()}
     cls = labels.classify(np.atleast_1d(s["k1"]), np.atleast_1d(s["k2"]), np.atleast_1d(s["k3"]))[0]
     above = (s["p_start"][2] - s["target"][2]) * 1e3
-    f = s["f"][:2] * 1e3 + 0.0  # + 0.0: no "-0"
+    f = np.round(s["f"][:2] * 1e3) + 0.0  # + 0.0: no "-0"
     return (f"trial {int(s['trial'])}, leg {robot.LEGS[int(s['leg'])]}: {terrain.PRIMITIVES[int(s['kind'])]} "
             f"{s['height'] * 100:.0f} cm, rot {s['rotation']:.0f}°, offset ({s['offset'][0] * 1e3:+.0f}, "
             f"{s['offset'][1] * 1e3:+.0f}) mm, f ({f[0]:+.0f}, {f[1]:+.0f}) mm\n"
@@ -244,7 +246,8 @@ def render_trial_feet(data: str | os.PathLike, out: str | os.PathLike, *, per_cl
     replays = {}
     for trial in sorted({int(samples["trial"][r]) for rows in picked.values() for r in rows}):
         replays[trial] = replay_trial(samples, trial, config, engine=engine)
-    model = render.scene_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim)
+    model = render.scene_model(trials.WORLD_SHAPE, trials.WORLD_CELL, trials.WORLD_ORIGIN, config.sim,
+                               see_through=[f"{leg}_tibia" for leg in robot.LEGS])  # the foot behind its tibia
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])
     paths, index = [], {"data": str(data), "engine": engine, "config_hash_matches": hash_ok,
                         "per_class": per_class, "replay_tolerance_m": REPLAY_TOLERANCE, "groups": {}}
