@@ -179,7 +179,7 @@ def test_render_trajectory_of_a_swaying_robot(gl, scene, tmp_path):
     qpos[:, 2] += 0.005 * np.cos(t)
     markers = [[render.Marker((float(x), 0.14, 0.0), render.GREEN, 0.006)] for x in qpos[:, 0]]
     path = render.render_trajectory(model, hfield, qpos, tmp_path / "walk.gif", markers_per_frame=markers,
-                                    fps=8, width=SMALL[0], height=SMALL[1], distance=0.5)
+                                    fps=8, width=SMALL[0], height=SMALL[1], distance=0.5, shadows=False)
     with Image.open(path) as image:
         assert image.n_frames == t.size and image.size == SMALL
         frames = []

@@ -97,13 +97,13 @@ def scene_spec(spec: mujoco.MjSpec, *, hfield: str = "terrain", geom: str = "ter
     ``see_through`` made faint (alpha 0.3: the tibias in close-ups of their feet) and a larger
     offscreen buffer. Nothing here changes the physics; the model keeps the same qpos layout.
 
-    ``texels_per_cell``: texture resolution (default: 8 up to 4096 texels a side; cell
+    ``texels_per_cell``: texture resolution (default: 8, fewer past 2048 texels a side; cell
     borders are drawn from 4 up, so pass 2 for overviews of large terrains)."""
     field = spec.hfield(hfield)
     if field is None or spec.geom(geom) is None:
         raise RenderError(f"the spec has no height field {hfield!r} drawn by geom {geom!r}")
     cells = max(field.nrow, field.ncol) - 1
-    tpc = texels_per_cell or int(np.clip(4096 // max(cells, 1), 1, 8))
+    tpc = texels_per_cell or int(np.clip(2048 // max(cells, 1), 1, 8))
     texture = spec.add_texture(name=TERRAIN_TEXTURE, type=mujoco.mjtTexture.mjTEXTURE_2D,
                                width=(field.ncol - 1) * tpc, height=(field.nrow - 1) * tpc, nchannel=3)
     texture.data = bytes((field.ncol - 1) * tpc * (field.nrow - 1) * tpc * 3)  # coloured per world
@@ -243,13 +243,15 @@ class SceneRenderer:
     """
 
     def __init__(self, model: mujoco.MjModel, width: int = 480, height: int = 360, *,
-                 shadow_radius: float = 0.12):
+                 shadow_radius: float = 0.12, shadows: bool = True):
         self.model = copy.copy(model)
         self.width, self.height = int(width), int(height)
         # the sun's shadow map covers +-shadow_radius (m) around the camera's look-at point:
         # its resolution is spread over that square only (no shadow acne in close-ups)
         self.model.vis.map.shadowclip = shadow_radius / max(self.model.stat.extent, 1e-9)
         self._sun = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_LIGHT, "sun")
+        if self._sun >= 0 and not shadows:  # the shadow pass costs about a frame on a software renderer
+            self.model.light_castshadow[self._sun] = False
         self._sun_height = 0.5  # m above the look-at point, along the sun's direction
         self._data = mujoco.MjData(self.model)
         self._renderer = None
@@ -347,19 +349,23 @@ def terrain_colours(z: np.ndarray, width: int, height: int) -> np.ndarray:
     # texel centres in cell units (texel row 0 at +y, as MuJoCo maps a 2-D texture)
     cu = (np.arange(width) + 0.5) / width * (ncol - 1)
     rv = (height - np.arange(height) - 0.5) / height * (nrow - 1)
-    c0 = np.clip(np.floor(cu).astype(int), 0, ncol - 2)
-    r0 = np.clip(np.floor(rv).astype(int), 0, nrow - 2)
-    fc, fr = (cu - c0)[None, :], (rv - r0)[:, None]
-    zz = ((1 - fr) * ((1 - fc) * z[r0[:, None], c0[None, :]] + fc * z[r0[:, None], c0[None, :] + 1])
-          + fr * ((1 - fc) * z[r0[:, None] + 1, c0[None, :]] + fc * z[r0[:, None] + 1, c0[None, :] + 1]))
-    t = np.clip((zz - level) / 0.02, -1, 1)[..., None]  # the surface's own (bilinear) height
-    flat, low, high = np.array([0.86, 0.84, 0.78]), np.array([0.2, 0.45, 0.85]), np.array([0.7, 0.35, 0.12])
-    rgb = np.where(t < 0, flat + (-t) * (low - flat), flat + t * (high - flat))
+
+    def lerp(values, at, axis):  # linear interpolation of ``values`` along ``axis`` at ``at``
+        i = np.clip(np.floor(at).astype(int), 0, values.shape[axis] - 2)
+        w = (at - i).astype(np.float32)
+        lo, hi = np.take(values, i, axis=axis), np.take(values, i + 1, axis=axis)
+        return lo + (hi - lo) * (w[:, None] if axis == 0 else w[None, :])
+
+    zz = lerp(lerp(np.asarray(z, np.float32), cu, axis=1), rv, axis=0)  # bilinear, (height, width)
+    t = np.clip((zz - level) / 0.02, -1, 1)  # the surface's own (bilinear) height
+    flat = np.array([0.86, 0.84, 0.78], np.float32)
+    low, high = np.array([0.2, 0.45, 0.85], np.float32), np.array([0.7, 0.35, 0.12], np.float32)
+    rgb = flat + np.abs(t)[..., None] * np.where((t < 0)[..., None], low - flat, high - flat)
     if width / max(ncol - 1, 1) >= 4:  # cell borders (half-way between vertices), one texel wide
         col, row = np.rint(cu).astype(int), np.rint(rv).astype(int)
         edge_c = np.r_[False, col[1:] != col[:-1]]
         edge_r = np.r_[False, row[1:] != row[:-1]]
-        rgb = rgb * np.where(edge_r[:, None] | edge_c[None, :], 0.72, 1.0)[..., None]
+        rgb *= np.where(edge_r[:, None] | edge_c[None, :], np.float32(0.72), np.float32(1.0))[..., None]
     return np.clip(rgb * 255, 0, 255).astype(np.uint8)
 
 
@@ -482,7 +488,8 @@ def render_trajectory(model: mujoco.MjModel, hfield_data: np.ndarray, qpos: np.n
                       out_path: str | os.PathLike, *,
                       markers_per_frame: Sequence[Sequence[Marker]] | None = None,
                       fps: float = 20.0, width: int = 480, height: int = 360,
-                      distance: float = 0.7, azimuth: float = 120.0, elevation: float = -30.0) -> Path:
+                      distance: float = 0.7, azimuth: float = 120.0, elevation: float = -30.0,
+                      shadows: bool = True) -> Path:
     """Renders a motion as an animated GIF; returns ``out_path``.
 
     model: the scene (any model whose first joint is the trunk's free joint). A model from
@@ -493,6 +500,7 @@ def render_trajectory(model: mujoco.MjModel, hfield_data: np.ndarray, qpos: np.n
     markers_per_frame: T sequences of :class:`Marker` (e.g. the chosen footholds), or None.
     fps: frames per second of the GIF. Camera: looks at the trunk (qpos[t, :3]) from
         ``distance`` m at ``azimuth`` / ``elevation`` deg, following it.
+    shadows: the sun's shadows (False: about twice as fast on a software renderer).
     """
     qpos = np.asarray(qpos, np.float64)
     if qpos.ndim != 2 or qpos.shape[1] != model.nq or qpos.shape[0] == 0:
@@ -502,7 +510,7 @@ def render_trajectory(model: mujoco.MjModel, hfield_data: np.ndarray, qpos: np.n
     if markers_per_frame is not None and len(markers_per_frame) != qpos.shape[0]:
         raise RenderError(f"markers_per_frame has {len(markers_per_frame)} entries for {qpos.shape[0]} frames")
     frames = []
-    with SceneRenderer(model, width, height, shadow_radius=0.6 * distance) as renderer:
+    with SceneRenderer(model, width, height, shadow_radius=0.6 * distance, shadows=shadows) as renderer:
         renderer.set_terrain(hfield_data)
         for t, q in enumerate(qpos):
             camera = Camera(tuple(q[:3]), distance, azimuth, elevation)
