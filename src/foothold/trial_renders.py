@@ -250,7 +250,8 @@ def render_trial_feet(data: str | os.PathLike, out: str | os.PathLike, *, per_cl
                                see_through=[f"{leg}_tibia" for leg in robot.LEGS])  # the foot behind its tibia
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])
     paths, index = [], {"data": str(data), "engine": engine, "config_hash_matches": hash_ok,
-                        "per_class": per_class, "replay_tolerance_m": REPLAY_TOLERANCE, "groups": {}}
+                        "per_class": per_class, "replay_tolerance_m": REPLAY_TOLERANCE,
+                        "meta": runs.run_metadata(), "groups": {}}
     frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     with render.SceneRenderer(model, *frame, shadow_radius=0.1) as renderer:
         for trial, replay in replays.items():  # one world (GL context) per trial
