@@ -225,6 +225,9 @@ def test_pick_feet_spreads_over_slippage(tiny_sweep):
         assert rows.size <= 2
         assert np.all(np.isin(samples["status"][rows], trial_renders.MEASURED))
         assert np.all(np.diff(samples["slippage"][rows]) >= 0)
+        for row in rows:
+            text = trial_renders.caption(samples, row)
+            assert text.count("\n") == 2 and "-0.00" not in text and "slippage" in text
     with pytest.raises(trial_renders.ReplayError):
         trial_renders.pick_feet(samples, 0)
 

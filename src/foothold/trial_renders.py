@@ -201,9 +201,9 @@ def foot_markers(samples: Mapping[str, np.ndarray], row: int, *, at_end: bool) -
     arm = robot.FOOT_RADIUS + 0.004  # m: the bars stick out of the sphere
     markers = [render.Marker(target, (0.1, 0.85, 0.2, 0.22), robot.FOOT_RADIUS, "sphere"),
                render.Marker(target, render.GREEN, arm, "xcross")]
-    if at_end:
-        markers.append(render.Marker(tuple(samples["p_start"][row].astype(np.float64)), render.ORANGE, arm, "cross"))
+    if at_end:  # the end first: where the two crosses overlap, the first drawn shows
         markers.append(render.Marker(tuple(samples["p_end"][row].astype(np.float64)), render.RED, arm, "cross"))
+        markers.append(render.Marker(tuple(samples["p_start"][row].astype(np.float64)), render.ORANGE, arm, "cross"))
     else:
         markers.append(render.Marker(tuple(samples["p_start"][row].astype(np.float64)), render.RED, arm, "cross"))
     return markers
@@ -214,16 +214,21 @@ def caption(samples: Mapping[str, np.ndarray], row: int) -> str:
     s = {k: v[row] for k, v in samples.items()}
     codes = {v: k for k, v in STATUS.items()}
     cls = labels.classify(np.atleast_1d(s["k1"]), np.atleast_1d(s["k2"]), np.atleast_1d(s["k3"]))[0]
-    above = (s["p_start"][2] - s["target"][2]) * 1e3
-    f = np.round(s["f"][:2] * 1e3) + 0.0  # + 0.0: no "-0"
+
+    def num(value, scale: float = 1.0, digits: int = 2) -> float:  # rounded, never "-0.00"
+        return round(float(value) * scale, digits) + 0.0
+
+    above = num(s["p_start"][2] - s["target"][2], 1e3)
     return (f"trial {int(s['trial'])}, leg {robot.LEGS[int(s['leg'])]}: {terrain.PRIMITIVES[int(s['kind'])]} "
-            f"{s['height'] * 100:.0f} cm, rot {s['rotation']:.0f}°, offset ({s['offset'][0] * 1e3:+.0f}, "
-            f"{s['offset'][1] * 1e3:+.0f}) mm, f ({f[0]:+.0f}, {f[1]:+.0f}) mm\n"
+            f"{s['height'] * 100:.0f} cm, rot {s['rotation']:.0f}°, offset ({num(s['offset'][0], 1e3, 0):+.0f}, "
+            f"{num(s['offset'][1], 1e3, 0):+.0f}) mm, f ({num(s['f'][0], 1e3, 0):+.0f}, "
+            f"{num(s['f'][1], 1e3, 0):+.0f}) mm\n"
             f"class {cls} · slippage {s['slippage']:.3f} (sliding {s['sliding'] * 1e3:.2f} mm) · "
             f"rest offset {s['rest_offset'] * 1e3:.2f} mm ({above:+.2f} mm above target) · "
             f"status {codes.get(int(s['status']), s['status'])}\n"
-            f"foot surface K1 {s['k1'] * 100:+.2f} cm, K2 {s['k2'] * 100:.2f} cm, K3 {np.degrees(s['k3']):.0f}° · "
-            f"terrain K1 {s['terrain_k1'] * 100:+.2f} cm, K2 {s['terrain_k2'] * 100:.2f} cm")
+            f"foot surface K1 {num(s['k1'], 100):+.2f} cm, K2 {num(s['k2'], 100):.2f} cm, "
+            f"K3 {np.degrees(s['k3']):.0f}° · terrain K1 {num(s['terrain_k1'], 100):+.2f} cm, "
+            f"K2 {num(s['terrain_k2'], 100):.2f} cm")
 
 
 LEGEND = ("Green bars and translucent green sphere: the target (the sphere resting on its cell's "
