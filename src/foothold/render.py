@@ -197,12 +197,13 @@ class Marker(NamedTuple):
     """A user geom drawn into a frame at ``pos`` (m), colour ``rgba``: a sphere of radius
     ``size`` ("sphere"), a cross of three bars of half-length ``size`` along the world axes
     ("cross"), or a flat cross along the two horizontal diagonals ("xcross", which stays
-    readable where it coincides with a "cross")."""
+    readable where it coincides with a "cross"); ``width``: bar radius (m, default size / 14)."""
 
     pos: tuple[float, float, float]
     rgba: tuple[float, float, float, float] = RED
     size: float = 0.0015
     shape: str = "sphere"
+    width: float | None = None
 
 
 MARKER_SHAPES = ("sphere", "cross", "xcross")
@@ -228,7 +229,8 @@ def _add_marker(scene: mujoco.MjvScene, marker: Marker) -> None:
         else:
             mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3),
                                 np.eye(3).ravel(), rgba)
-            mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, marker.size / 14,
+            width = marker.size / 14 if marker.width is None else marker.width
+            mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, width,
                                  pos - marker.size * axis, pos + marker.size * axis)
         scene.ngeom += 1
 

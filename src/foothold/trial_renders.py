@@ -201,9 +201,10 @@ def foot_markers(samples: Mapping[str, np.ndarray], row: int, *, at_end: bool) -
     arm = robot.FOOT_RADIUS + 0.004  # m: the bars stick out of the sphere
     markers = [render.Marker(target, (0.1, 0.85, 0.2, 0.22), robot.FOOT_RADIUS, "sphere"),
                render.Marker(target, render.GREEN, arm, "xcross")]
-    if at_end:  # the end first: where the two crosses overlap, the first drawn shows
+    if at_end:  # the start's bars thinner and longer: where the two crosses overlap both show
         markers.append(render.Marker(tuple(samples["p_end"][row].astype(np.float64)), render.RED, arm, "cross"))
-        markers.append(render.Marker(tuple(samples["p_start"][row].astype(np.float64)), render.ORANGE, arm, "cross"))
+        markers.append(render.Marker(tuple(samples["p_start"][row].astype(np.float64)), render.ORANGE,
+                                     1.4 * arm, "cross", width=arm / 30))
     else:
         markers.append(render.Marker(tuple(samples["p_start"][row].astype(np.float64)), render.RED, arm, "cross"))
     return markers
@@ -232,7 +233,7 @@ def caption(samples: Mapping[str, np.ndarray], row: int) -> str:
 
 
 LEGEND = ("Green bars and translucent green sphere: the target (the sphere resting on its cell's "
-          "centre); red bars: the foot centre; orange bars: the foot centre at the start. Cells 5 mm, "
+          "centre); red bars: the foot centre; thin long orange bars: the foot centre at the start. Cells 5 mm, "
           "coloured by height (blue below the ground level, brown above, full colour at 2 cm).")
 
 
