@@ -151,9 +151,10 @@ def test_primitive_batch_places_six_copies():
 
 @pytest.mark.slow
 def test_creep_is_small_against_the_spread_of_slippage(bench_common):
-    """(a) no-motion creep median x 5 <= p90 - p10 of slip under motion, (b) peaks/edges and
-    slopes facing away from f slip more than holes and flat cells, with deep depressions apart
-    from holes (benchmarks/trial_acceptance.py reports the full numbers)."""
+    """(a) no-motion creep median x 5 <= p90 - p10 of the sliding under motion, (b) convex cells
+    (peaks, edges) and slopes facing away from f slip more than concave cells, and those more
+    than flat ones, at p90 (classes of foothold.labels on the foot surface;
+    benchmarks/trial_acceptance.py reports the full numbers)."""
     variants, batch = bench_common.sweep_sample(140, seed=1)
     config = trials.TrialConfig(backend="c")
     moving = trials.run_trials(batch, config)
@@ -163,10 +164,12 @@ def test_creep_is_small_against_the_spread_of_slippage(bench_common):
     creep_mm = still.sliding[ok] * 1e3
     p10, p90 = np.percentile(slip_mm, [10, 90])
     assert p90 - p10 >= 5 * np.median(creep_mm)
-    cls = bench_common.classify(variants, moving)
+    from foothold import labels
+
+    cls = labels.classify(*(moving.features[..., j] for j in range(3)))
     p90_of = {c: np.percentile(moving.slippage[(cls == c) & ok], 90)
-              for c in ("flat", "hole", "slope away", "peak/edge")}
-    assert min(p90_of["peak/edge"], p90_of["slope away"]) > p90_of["hole"] > p90_of["flat"]
+              for c in ("flat", "concave", "slope away from f", "convex")}
+    assert min(p90_of["convex"], p90_of["slope away from f"]) > p90_of["concave"] > p90_of["flat"]
 
 
 @pytest.mark.slow
