@@ -48,7 +48,7 @@ def flat_walk_c():
 
 def test_a_flat_walk_covers_its_distance_level_and_without_slipping(flat_walk_c):
     config, w = flat_walk_c
-    trunk = w.trunk[0].reshape(-1, 7)
+    trunk = w.qpos[0].reshape(-1, w.qpos.shape[-1])
     commanded = config.steps * config.gait.step_length
     assert trunk[-1, 0] - trunk[0, 0] == pytest.approx(commanded, rel=DISTANCE_TOL)
     tilt = np.degrees(np.abs(np.asarray(gait.roll_pitch_of(jnp.asarray(trunk[:, 3:7])))))
@@ -125,7 +125,7 @@ def test_walk_command_writes_its_run_folder(tmp_path):
     assert code == 0
     results = json.loads((out / "results.json").read_text())
     assert set(results["conditions"]) == {"nominal"} and results["steps"] == 4
-    for name in ("config.json", "meta.json", "stances.npz", "trunk.npz", "fig9_accumulated_slippage.png",
+    for name in ("config.json", "meta.json", "stances.npz", "walks.npz", "fig9_accumulated_slippage.png",
                  "fig10_trunk_paths.png"):
         assert (out / name).exists(), name
 
@@ -138,7 +138,7 @@ def test_mjx_and_mujoco_c_walk_alike(flat_walk_c):
 
     config, c = flat_walk_c
     m = _walk(_flat(), dataclasses.replace(config, backend="mjx"))
-    gap = np.linalg.norm(m.trunk[0, -1, -1, :3] - c.trunk[0, -1, -1, :3])
+    gap = np.linalg.norm(m.qpos[0, -1, -1, :3] - c.qpos[0, -1, -1, :3])
     assert gap < PATH_AGREEMENT
     rough = experiments.test_terrain(experiments.ExperimentConfig(terrain_size=(1.6, 1.6)))
     rough_config = walk.WalkConfig(steps=20, path="straight", backend="c")

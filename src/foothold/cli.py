@@ -385,6 +385,25 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
     _config_flags(feet, "foothold.trial_renders:render_trial_feet")(
         "--per-class", "feet per class or group, at evenly spaced quantiles of slippage", type=int)
     feet.set_defaults(func=_cmd_render_trials)
+    walk = what.add_parser(
+        "walk", help="an animated GIF of one walker of a walk run, its chosen footholds marked",
+        description="Replays the robot's recorded poses of a `foothold walk` (or experiments) run folder "
+                    "over its terrain; the camera follows the trunk; chosen footholds are green dots.")
+    walk.add_argument("--walk", required=True, help="walk run folder, e.g. runs/walk_random")
+    walk.add_argument("--out", required=True, help="GIF file to write")
+    add = _config_flags(walk, "foothold.experiments:render_walk")
+    add("--walker", "walker (condition x run) index", type=int)
+    add("--frames", "frames of the GIF, evenly spaced over the walk", type=int)
+    add("--fps", "frames per second", type=float)
+    walk.set_defaults(func=_cmd_render_walk)
+
+
+def _cmd_render_walk(args: argparse.Namespace) -> int:
+    _headless_gl()
+    from foothold import experiments
+
+    print(experiments.render_walk(args.walk, args.out, **_given(args, "walker", "frames", "fps")))
+    return 0
 
 
 def _cmd_render_trials(args: argparse.Namespace) -> int:

@@ -147,21 +147,24 @@ def run_conditions(config: ExperimentConfig, conditions: Sequence[str], scorers:
 
 
 def write_results(results: dict, out: Path, terrain: Terrain, *, conditions: Sequence[str]) -> list[Path]:
-    """results.json, Fig. 9 (accumulated slippage) and Fig. 10 (trunk paths) into ``out``, and
-    the per-stance records (stances.npz) and trunk poses per tick (trunk.npz)."""
+    """results.json, Fig. 9 (accumulated slippage) and Fig. 10 (trunk paths) into ``out``, the
+    per-stance records (stances.npz) and the robot's pose per tick and chosen cells (walks.npz)."""
     from foothold import plots
 
     walks, rows = results["_walks"], results["_rows"]
     public = {k: v for k, v in results.items() if not k.startswith("_")}
     runs.atomic_write_json(out / "results.json", public)
     runs.atomic_write_npz(out / "stances.npz", compressed=True, **rows._asdict())
-    runs.atomic_write_npz(out / "trunk.npz", compressed=True, trunk=walks.trunk.astype(np.float32),
-                          pose0=walks.pose0, desired=results["_desired"])
+    runs.atomic_write_npz(out / "walks.npz", compressed=True, qpos=walks.qpos.astype(np.float32),
+                          pose0=walks.pose0, cell=walks.cell, desired=results["_desired"],
+                          conditions=np.array(list(conditions)), runs=np.int64(results["runs"]),
+                          heights=np.asarray(terrain.z, np.float32), terrain_cell=np.float64(terrain.cell),
+                          terrain_origin=np.asarray(terrain.origin, np.float64))
     curves = {c: np.asarray(results["conditions"][c]["curves"]) for c in conditions}
     paths = [out / "fig9_accumulated_slippage.png", out / "fig10_trunk_paths.png"]
     plots.accumulated_slippage_figure(curves, paths[0], steps=results["steps"])
     n_runs = results["runs"]
-    trunk_xy = {c: walks.trunk[j * n_runs:(j + 1) * n_runs, :, :, :2].reshape(n_runs, -1, 2)
+    trunk_xy = {c: walks.qpos[j * n_runs:(j + 1) * n_runs, :, :, :2].reshape(n_runs, -1, 2)
                 for j, c in enumerate(conditions)}
     plots.trunk_paths_figure(trunk_xy, results["_desired"][:, :2], terrain, paths[1])
     return paths
@@ -196,7 +199,7 @@ def load_strategy(strategy: str) -> tuple[str, dict]:
 
 def walk_run(config: WalkRunConfig, out, *, progress: bool = True) -> dict:
     """``foothold walk``: ``runs`` walks with one strategy -> results.json, stances.npz,
-    trunk.npz, the accumulated slippage and the trunk paths (PNG) in run folder ``out``."""
+    walks.npz, the accumulated slippage and the trunk paths (PNG) in run folder ``out``."""
     from foothold.terrain import load_terrain
 
     name, scorers = load_strategy(config.strategy)  # a bad scorer file fails before any work
@@ -207,3 +210,43 @@ def walk_run(config: WalkRunConfig, out, *, progress: bool = True) -> dict:
     results["strategy"] = config.strategy
     write_results(results, out, terrain, conditions=[name])
     return {k: v for k, v in results.items() if not k.startswith("_")}
+
+
+def render_walk(walk_dir, out, *, walker: int = 0, frames: int = 120, fps: float = 12.0) -> Path:
+    """An animated GIF of one walker of a walk run folder (``walks.npz``): the robot over its
+    terrain (flat ground for a ``flat`` condition), the camera following the trunk, the footholds
+    it chose so far marked green. Returns the GIF's path."""
+    from foothold import render, robot, sim
+    from foothold.render import Marker
+
+    path = Path(walk_dir) / "walks.npz"
+    if not path.is_file():
+        raise ExperimentError(f"{walk_dir} holds no walks.npz: not a walk run folder")
+    with np.load(path) as z:
+        qpos, cells = z["qpos"], z["cell"]
+        names, n_runs = [str(c) for c in z["conditions"]], int(z["runs"])
+        terrain = Terrain(z=z["heights"], cell=float(z["terrain_cell"]), origin=tuple(z["terrain_origin"]))
+    if not 0 <= walker < qpos.shape[0]:
+        raise ExperimentError(f"walker must be in [0, {qpos.shape[0]}), got {walker}")
+    if not 2 <= frames <= 2000:
+        raise ExperimentError(f"frames must be in [2, 2000], got {frames}")
+    if names[walker // n_runs] == "flat":
+        terrain = flat_like(terrain)
+    prepared = walk.prepare_terrain(terrain)
+    z_range = walk.z_range((prepared,))
+    model = render.scene_model(terrain.z.shape, terrain.cell, terrain.origin, z_range=z_range)
+    hfield = sim.hfield_batch(terrain.z[None], z_range)[0]
+    steps, ticks = qpos.shape[1:3]
+    pick = np.linspace(0, steps * ticks - 1, frames).round().astype(int)
+    flat_qpos = qpos[walker].reshape(steps * ticks, -1)[pick]
+    chosen = cells[walker]  # (S, 6, 2)
+    markers = []
+    for t in pick:
+        done = chosen[: t // ticks + 1].reshape(-1, 2)
+        done = done[done[:, 0] >= 0]
+        xy = np.array(terrain.origin) + done[:, ::-1] * terrain.cell
+        z = prepared.centres[done[:, 0], done[:, 1]] - robot.FOOT_RADIUS
+        markers.append([Marker((float(a), float(b), float(c)), (0.1, 0.8, 0.2, 1.0), 0.003)
+                        for (a, b), c in zip(xy[-60:], z[-60:])])
+    return render.render_trajectory(model, hfield, flat_qpos, out, markers_per_frame=markers, fps=fps,
+                                    shadows=False)

@@ -138,14 +138,15 @@ def scene_spec(spec: mujoco.MjSpec, *, hfield: str = "terrain", geom: str = "ter
 
 
 def scene_model(world_shape: tuple[int, int], cell: float, origin: tuple[float, float],
-                sim_config=None, **options) -> mujoco.MjModel:
-    """The render twin of ``foothold.sim.build_model(world_shape, cell, origin, sim_config)``:
-    the same robot and height field (qpos carry over) with :func:`scene_spec`'s additions
-    (``options``: its keywords)."""
+                sim_config=None, z_range=None, **options) -> mujoco.MjModel:
+    """The render twin of ``foothold.sim.build_model(world_shape, cell, origin, sim_config,
+    z_range)``: the same robot and height field (qpos carry over) with :func:`scene_spec`'s
+    additions (``options``: its keywords)."""
     from foothold import sim
 
     config = sim.SimConfig() if sim_config is None else sim_config
-    spec = sim.build_spec(tuple(world_shape), float(cell), tuple(origin), config)
+    spec = sim.build_spec(tuple(world_shape), float(cell), tuple(origin), config,
+                          sim.Z_RANGE if z_range is None else tuple(z_range))
     return scene_spec(spec, **options).compile()
 
 

@@ -47,7 +47,7 @@ class Walks(NamedTuple):
     pose0: np.ndarray  # (W, S, 3) measured trunk pose at each step's start
     slide: np.ndarray  # (W, S, 6, 3) each foot's sliding at its contact during step s, m
     slide_path: np.ndarray  # (W, S, 6) its path length, m
-    trunk: np.ndarray  # (W, S, T, 7) trunk position and quaternion after every tick
+    qpos: np.ndarray  # (W, S, T, nq) the robot's pose after every tick (trunk: the first 7)
     min_upright: np.ndarray  # (W, S) lowest cos(tilt) of the trunk in step s
     finite: np.ndarray  # (W, S) bool, state finite through step s
     env_steps: int  # world-steps simulated
@@ -144,11 +144,11 @@ def _run_mjx(prepared, batch, config, scorers, impl) -> Walks:
                 d, st, phys, up = carry
                 st, ctrl = walk.track(st, d.qpos[:3], d.qpos[3:7], (i + 1.0) / ticks, config)
                 d, phys, u = physics(d, phys, ctrl)
-                return (d, st, phys, jnp.minimum(up, u)), d.qpos[:7]
+                return (d, st, phys, jnp.minimum(up, u)), d.qpos
 
-            (d, st, phys, up), trunk = jax.lax.scan(tick, (d, st, phys, jnp.float32(1.0)), jnp.arange(ticks))
+            (d, st, phys, up), poses = jax.lax.scan(tick, (d, st, phys, jnp.float32(1.0)), jnp.arange(ticks))
             finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-            return (d, walk.next_step(st), phys), (rec, phys[0] - slide0, phys[1] - path0, trunk, up, finite)
+            return (d, walk.next_step(st), phys), (rec, phys[0] - slide0, phys[1] - path0, poses, up, finite)
 
         _, out = jax.lax.scan(gait_step, (d, state, phys), (commands, commands_next))
         return out
@@ -160,18 +160,18 @@ def _run_mjx(prepared, batch, config, scorers, impl) -> Walks:
         with scope():  # MJX reads its collider table while tracing
             return batched(mx.replace(hfield_data=hfield_data), *args)
 
-    rec, slide, path, trunk, up, finite = go(jnp.asarray(hfield), centres, state0, jnp.asarray(qpos0, jnp.float32),
+    rec, slide, path, poses, up, finite = go(jnp.asarray(hfield), centres, state0, jnp.asarray(qpos0, jnp.float32),
                                              commands, commands_next, jnp.asarray(batch.choices, jnp.int32))
     n_walkers, n_steps = commands.shape[:2]
-    return _walks(rec, slide, path, trunk, up, np.cumprod(np.asarray(finite), axis=1).astype(bool),
+    return _walks(rec, slide, path, poses, up, np.cumprod(np.asarray(finite), axis=1).astype(bool),
                   n_walkers * (config.settle_ticks + n_steps * ticks) * cs)
 
 
-def _walks(rec, slide, path, trunk, up, finite, env_steps) -> Walks:
+def _walks(rec, slide, path, qpos, up, finite, env_steps) -> Walks:
     g = lambda x: np.asarray(x)  # noqa: E731
     return Walks(cell=g(rec.cell), features=g(rec.features), found=g(rec.found), f=g(rec.f),
                  height_offset=g(rec.height_offset), pose0=g(rec.pose0), slide=g(slide), slide_path=g(path),
-                 trunk=g(trunk), min_upright=g(up), finite=g(finite), env_steps=int(env_steps))
+                 qpos=g(qpos), min_upright=g(up), finite=g(finite), env_steps=int(env_steps))
 
 
 # --- MuJoCo C ----------------------------------------------------------------------------------
@@ -227,7 +227,7 @@ def _run_c(prepared, batch, config, scorers, progress) -> Walks:
         finite &= np.isfinite(out).all(axis=(1, 2))
         return qpos[:, -1]
 
-    records, slides, paths, trunks, ups, finites = [], [], [], [], [], []
+    records, slides, paths, poses, ups, finites = [], [], [], [], [], []
     with rollout.Rollout(nthread=nthread) as pool:
         qpos = advance(pool, state.ctrl, config.settle_ticks * cs) if config.settle_ticks else qpos0
         for k in tqdm(range(n_steps), desc="walk (MuJoCo C)", unit="step", disable=not progress, leave=False):
@@ -236,21 +236,21 @@ def _run_c(prepared, batch, config, scorers, progress) -> Walks:
                               walk.Policy(jnp.asarray(batch.choices, jnp.int32)))
             slide0, path0 = slide.copy(), path.copy()
             up = np.ones(n_walkers)
-            trunk = []
+            tick_qpos = []
             for i in range(ticks):
                 measured = jnp.asarray(np.nan_to_num(qpos[:, :7]), jnp.float32)
                 state, ctrl = track(state, measured[:, :3], measured[:, 3:7], (i + 1.0) / ticks)
                 qpos = advance(pool, ctrl, cs)
-                trunk.append(qpos[:, :7].copy())
+                tick_qpos.append(qpos.copy())
             state = walk.next_step(state)
             records.append(rec)
             slides.append(slide - slide0)
             paths.append(path - path0)
-            trunks.append(np.stack(trunk, axis=1))
+            poses.append(np.stack(tick_qpos, axis=1))
             ups.append(up.copy())
             finites.append(finite.copy())
     rec = jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x], axis=1), *records)
-    return _walks(rec, np.stack(slides, 1), np.stack(paths, 1), np.stack(trunks, 1), np.stack(ups, 1),
+    return _walks(rec, np.stack(slides, 1), np.stack(paths, 1), np.stack(poses, 1), np.stack(ups, 1),
                   np.stack(finites, 1), n_walkers * (config.settle_ticks + n_steps * ticks) * cs)
 
 

@@ -1,0 +1,168 @@
+"""The paper, end to end (§4, §5): data, learning, and the walking experiments of Fig. 9/10.
+
+``foothold reproduce --preset quick`` runs, each stage a run folder under ``--out``:
+
+1. ``sweep/``: the primitive sweep (§4.1, second strategy; ``foothold.collect``);
+2. ``walkdata/``: random-foothold walks on a training terrain (§4.1, first strategy), in the
+   same dataset format (``foothold.collect.collect_walk``);
+3. ``fit_walk_k123/``, ``fit_prim_k12/``, ``fit_prim_k123/``: the three scorers of Fig. 9
+   (``foothold.fit``);
+4. ``experiments/``: the five conditions on a test terrain that no scorer was trained on
+   (``foothold.experiments``): results.json, Fig. 9, Fig. 10;
+5. ``report.md``: the figures, the results table, the config and the time of every stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from foothold import collect, experiments, gait, runs, walk
+from foothold.evolve import EvolveConfig
+
+CONDITIONS = ("flat", "random", "walk_k123", "prim_k12", "prim_k123")
+FITS = {"walk_k123": ("walkdata", ("k1", "k2", "k3")), "prim_k12": ("sweep", ("k1", "k2")),
+        "prim_k123": ("sweep", ("k1", "k2", "k3"))}
+
+
+class ReproduceError(ValueError):
+    """The reproduction is configured wrongly."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ReproduceConfig:
+    sweep: collect.SweepConfig = dataclasses.field(default_factory=lambda: collect.preset("paper"))
+    walk_data: collect.WalkDataConfig = dataclasses.field(default_factory=collect.WalkDataConfig)
+    evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
+    experiment: experiments.ExperimentConfig = dataclasses.field(default_factory=experiments.ExperimentConfig)
+
+    def __post_init__(self):
+        if self.walk_data.terrain_seed == self.experiment.terrain_seed:
+            raise ReproduceError("the walking data must come from another terrain than the test terrain "
+                                 f"(both seed {self.experiment.terrain_seed})")
+
+    def with_backend(self, backend: str) -> "ReproduceConfig":
+        if backend == "auto":
+            return self
+        sweep = dataclasses.replace(self.sweep, trial=dataclasses.replace(self.sweep.trial, backend=backend))
+        data = dataclasses.replace(self.walk_data, walk=dataclasses.replace(self.walk_data.walk, backend=backend))
+        exp = dataclasses.replace(self.experiment, walk=dataclasses.replace(self.experiment.walk, backend=backend))
+        return dataclasses.replace(self, sweep=sweep, walk_data=data, experiment=exp)
+
+    def with_terrain_seed(self, seed: int) -> "ReproduceConfig":
+        """Test terrain ``seed``; the walking data then come from ``seed + 1``."""
+        return dataclasses.replace(self, experiment=dataclasses.replace(self.experiment, terrain_seed=seed),
+                                   walk_data=dataclasses.replace(self.walk_data, terrain_seed=seed + 1))
+
+
+def presets() -> dict[str, ReproduceConfig]:
+    quick_walk = walk.WalkConfig(steps=60, path="straight")
+    square = walk.WalkConfig(gait=gait.GaitConfig(step_length=0.014), steps=350, path="square")
+    return {
+        # 2-core CPU: a 560-trial sweep, four 60-step random walks, a small EA, 15 walks of 60 steps
+        "quick": ReproduceConfig(
+            sweep=collect.SweepConfig(directions_deg=(0.0, 180.0), repeats=1, shard_trials=280),
+            walk_data=collect.WalkDataConfig(walk=dataclasses.replace(quick_walk, seed=1), runs=4,
+                                             runs_per_shard=4, terrain_seed=1),
+            evolve=EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6),
+                                refine_steps=100, bins=8, min_count=2),
+            experiment=experiments.ExperimentConfig(walk=quick_walk, terrain_seed=0, runs=3)),
+        # the paper: 5,600 trials, 8 square walks of 350 steps, the full EA, the 350-step square
+        "paper": ReproduceConfig(
+            walk_data=collect.WalkDataConfig(walk=dataclasses.replace(square, seed=1), runs=8,
+                                             runs_per_shard=8, terrain_seed=1),
+            experiment=experiments.ExperimentConfig(walk=square, terrain_seed=0, runs=3)),
+    }
+
+
+def preset(name: str) -> ReproduceConfig:
+    registry = presets()
+    if name not in registry:
+        raise ReproduceError(f"unknown preset {name!r}; choose one of {sorted(registry)}")
+    return registry[name]
+
+
+def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
+    """Runs every stage into ``out``; returns the summary (also ``summary.json``)."""
+    from foothold import fit
+    from foothold.scorer import Scorer
+
+    collect.request_deterministic_xla()
+    test = experiments.test_terrain(config.experiment)
+    experiments.check_fits(config.experiment, test)  # before any stage runs
+    root = runs.prepare_run(out, config, kind="reproduce", resume=True)
+    seconds: dict[str, float] = {}
+
+    def timed(name, fn):
+        tic = time.perf_counter()
+        value = fn()
+        seconds[name] = round(time.perf_counter() - tic, 2)
+        if progress:
+            print(f"[foothold] {name}: done in {seconds[name]:.1f} s", flush=True)
+        return value
+
+    resume = lambda path: (root / path / "config.json").exists()  # noqa: E731
+    timed("sweep", lambda: collect.collect_primitives(config.sweep, root / "sweep", resume=resume("sweep"),
+                                                       progress=progress))
+    timed("walkdata", lambda: collect.collect_walk(config.walk_data, root / "walkdata",
+                                                    resume=resume("walkdata"), progress=progress))
+    scorers = {}
+    for name, (data, features) in FITS.items():
+        fit_config = fit.FitRunConfig(data=str(root / data), features=features, evolve=config.evolve)
+        scorers[name] = timed(f"fit_{name}", lambda c=fit_config, n=name: fit.fit_run(c, root / f"fit_{n}",
+                                                                                   progress=progress))
+    results = timed("experiments", lambda: experiments.run_conditions(config.experiment, CONDITIONS, scorers,
+                                                                      terrain=test, progress=progress))
+    exp_dir = root / "experiments"
+    exp_dir.mkdir(exist_ok=True)
+    experiments.write_results(results, exp_dir, test, conditions=CONDITIONS)
+    summary = {
+        "conditions": {c: {k: v for k, v in r.items() if "curves" not in k} for c, r in results["conditions"].items()},
+        "expected": _expected(results),
+        "test_terrain_seed": config.experiment.terrain_seed,
+        "walking_data_terrain_seed": config.walk_data.terrain_seed,
+        "backend": config.experiment.walk.backend,
+        "seconds": seconds,
+        "walk_env_steps_per_s": results["env_steps_per_s"],
+    }
+    runs.atomic_write_json(root / "summary.json", summary)
+    (root / "report.md").write_text(report_markdown(summary, config, root))
+    return summary
+
+
+def _expected(results: dict) -> dict:
+    """The paper's findings, as measured here: prim_k123 at most half of random, flat lowest,
+    primitives-trained at most walking-trained."""
+    final = {c: r["final_slippage_mean"] for c, r in results["conditions"].items()}
+    return {
+        "prim_k123 <= random / 2": final["prim_k123"] <= 0.5 * final["random"],
+        "flat lowest": final["flat"] == min(final.values()),
+        "prim_k123 <= walk_k123": final["prim_k123"] <= final["walk_k123"],
+        "ratio prim_k123 / random": round(final["prim_k123"] / max(final["random"], 1e-12), 3),
+    }
+
+
+def report_markdown(summary: dict, config: ReproduceConfig, root: Path) -> str:
+    lines = ["# Adaptive foothold selection, reproduced", "",
+             f"Test terrain: rough mock-up seed {summary['test_terrain_seed']} "
+             f"({config.experiment.terrain_size[0]} m × {config.experiment.terrain_size[1]} m); walking data "
+             f"from seed {summary['walking_data_terrain_seed']}; {config.experiment.runs} runs per condition, "
+             f"{config.experiment.walk.steps} steps, path `{config.experiment.walk.path}`, backend "
+             f"`{summary['backend']}`.", "",
+             "![Fig. 9](experiments/fig9_accumulated_slippage.png)", "",
+             "![Fig. 10](experiments/fig10_trunk_paths.png)", "",
+             "| condition | accumulated slippage (mean ± std) | sliding, m (mean ± std) | median slippage per stance | mean K4, mm | unreachable stances | runs that fell |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for c, r in summary["conditions"].items():
+        lines.append(f"| {c} | {r['final_slippage_mean']:.3f} ± {r['final_slippage_std']:.3f} | "
+                     f"{r['final_sliding_m_mean']:.4f} ± {r['final_sliding_m_std']:.4f} | "
+                     f"{r['median_slippage']:.4f} | {r['mean_k4_mm']:.1f} | {r['unreachable_stances']} | {r['falls']} |")
+    lines += ["", "The paper's findings, measured here:", ""]
+    lines += [f"- {k}: **{v}**" for k, v in summary["expected"].items()]
+    lines += ["", "Time per stage (s): " + ", ".join(f"{k} {v}" for k, v in summary["seconds"].items()),
+              f"; walks at {summary['walk_env_steps_per_s']:,} env-steps/s.", "",
+              "Config (`config.json` holds all of it):", "", "```json",
+              json.dumps(runs.to_jsonable(config), indent=1)[:4000], "```", ""]
+    return "\n".join(lines)
