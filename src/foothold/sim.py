@@ -272,8 +272,11 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 128) -> R
             state = np.empty(mujoco.mj_stateSize(m, spec_full))
             mujoco.mj_getState(m, d, state, spec_full)
             states.append(state)
+        # every world starts with a cold solver (as mj_resetData leaves it): the thread's MjData
+        # would otherwise carry the last world's warmstart into the next one
         state, sensordata = rollout.rollout(models, datas, np.array(states),
-                                            ctrl[start:stop].astype(np.float64))
+                                            ctrl[start:stop].astype(np.float64),
+                                            initial_warmstart=np.zeros((stop - start, model.nv)))
         qpos = state[:, :, 1:1 + nq]  # FULLPHYSICS starts with time, then qpos
         finite = np.all(np.isfinite(state), axis=(1, 2))
         trunk_z = qpos[:, :, 2]
