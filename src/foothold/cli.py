@@ -171,6 +171,30 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
                       help="at the end, close-ups of a few feet per class into OUT/renders/ "
                            "(as `foothold render trials`; needs --backend c)")
     prim.set_defaults(func=_cmd_collect_primitives)
+    walks = sweeps.add_parser(
+        "walk", help="random-foothold walks on a rough terrain -> the same sharded dataset format (§4.1, 1st strategy)")
+    walks.add_argument("--out", required=True, help="run folder, e.g. runs/walkdata")
+    walks.add_argument("--resume", action="store_true", help="continue an interrupted collection")
+    data = _config_flags(walks, "foothold.walkdata:WalkDataConfig")
+    data("--terrain-seed", "seed of the training terrain (the experiments walk on another)", type=int)
+    data("--runs", "random walks", type=int)
+    data("--runs-per-shard", "walks per shard (one batch)", type=int)
+    walk = _config_flags(walks, "foothold.walk:WalkConfig")
+    walk("--steps", "gait steps per walk", type=int)
+    walk("--path", "straight, or the 1 m square from its centre", choices=WALK_PATHS)
+    walk("--backend", "auto: MJX on a GPU, MuJoCo C otherwise", choices=BACKENDS)
+    walks.add_argument("--seed", type=int, default=1, help="seed of the walks' start poses and draws (default 1)")
+    walks.add_argument("--no-progress", action="store_true", help="no progress bar")
+    walks.set_defaults(func=_cmd_collect_walk)
+
+
+def _cmd_collect_walk(args: argparse.Namespace) -> int:
+    from foothold import walk, walkdata
+
+    config = walkdata.WalkDataConfig(walk=walk.WalkConfig(seed=args.seed, **_given(args, "steps", "path", "backend")),
+                                     **_given(args, "terrain_seed", "runs", "runs_per_shard"))
+    print(walkdata.collect_walk(config, args.out, resume=args.resume, progress=not args.no_progress))
+    return 0
 
 
 def _cmd_collect_primitives(args: argparse.Namespace) -> int:
@@ -412,6 +436,42 @@ def _cmd_render_trials(args: argparse.Namespace) -> int:
 
     for path in trial_renders.render_trial_feet(args.data, args.out, **_given(args, "per_class")):
         print(path)
+    return 0
+
+
+# --- reproduce (the paper end to end, walking included) ---------------------------------------
+
+REPRODUCE_PRESETS = ("quick", "paper")  # foothold.reproduce.presets() (tested)
+
+
+@_group
+def _add_reproduce(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "reproduce", help="the paper end to end: primitive sweep, walking data, three fits, Fig. 9 and 10",
+        description="Primitive sweep -> random-foothold walking data -> scorers walk_k123, prim_k12, "
+                    "prim_k123 -> the five walking conditions on a test terrain no scorer was trained on "
+                    "-> report.md with the figures, the results table, the config and the time per stage.")
+    parser.add_argument("--preset", choices=REPRODUCE_PRESETS, default="quick",
+                        help="quick: minutes on a 2-core CPU; paper: the paper's scale (default quick)")
+    parser.add_argument("--out", required=True, help="run folder, e.g. runs/reproduce_quick")
+    parser.add_argument("--terrain-seed", type=int, default=None,
+                        help="test terrain seed (the walking data use seed + 1; default the preset's)")
+    parser.add_argument("--backend", choices=BACKENDS, default="auto",
+                        help="every stage's engine: auto = MJX on a GPU, MuJoCo C otherwise (default auto)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.set_defaults(func=_cmd_reproduce)
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    import json
+
+    from foothold import reproduce
+
+    config = reproduce.preset(args.preset).with_backend(args.backend)
+    if args.terrain_seed is not None:
+        config = config.with_terrain_seed(args.terrain_seed)
+    summary = reproduce.reproduce(config, args.out, progress=not args.no_progress)
+    print(json.dumps({"expected": summary["expected"], "seconds": summary["seconds"]}, indent=1))
     return 0
 
 

@@ -81,15 +81,17 @@ def flat_like(terrain: Terrain) -> Terrain:
     return Terrain(z=np.zeros_like(terrain.z), cell=terrain.cell, origin=terrain.origin)
 
 
-def check_fits(config: ExperimentConfig, terrain: Terrain) -> np.ndarray:
-    """The walk's commands, after checking that every run's planned path keeps the walk's
-    margin from the terrain's edge (walk.WalkError otherwise): nothing is computed before."""
+def check_fits(config: ExperimentConfig, terrain: Terrain, starts: np.ndarray | None = None) -> np.ndarray:
+    """The walk's commands, after checking that every run's planned path (from ``starts``, by
+    default the config's runs) keeps the walk's margin from the terrain's edge (walk.WalkError
+    otherwise): nothing is computed before."""
     cmds = gait.commands(config.walk.path, config.walk.steps, config.walk.gait)
     z = np.asarray(terrain.z)
     if not np.isfinite(z).all():
         raise walk.WalkError("the terrain holds NaN/Inf heights")
     grid = walk.WalkTerrain(z, z, float(terrain.cell), tuple(map(float, terrain.origin)))
-    for start in run_starts(config, config.runs, config.walk.seed):
+    starts = run_starts(config, config.runs, config.walk.seed) if starts is None else starts
+    for start in starts:
         walk.check_fits(grid, gait.planned_poses(start, cmds), config.walk.margin)
     return cmds
 

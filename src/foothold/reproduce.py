@@ -4,7 +4,7 @@
 
 1. ``sweep/``: the primitive sweep (§4.1, second strategy; ``foothold.collect``);
 2. ``walkdata/``: random-foothold walks on a training terrain (§4.1, first strategy), in the
-   same dataset format (``foothold.collect.collect_walk``);
+   same dataset format (``foothold.walkdata.collect_walk``);
 3. ``fit_walk_k123/``, ``fit_prim_k12/``, ``fit_prim_k123/``: the three scorers of Fig. 9
    (``foothold.fit``);
 4. ``experiments/``: the five conditions on a test terrain that no scorer was trained on
@@ -19,7 +19,7 @@ import json
 import time
 from pathlib import Path
 
-from foothold import collect, experiments, gait, runs, walk
+from foothold import collect, experiments, gait, runs, walk, walkdata
 from foothold.evolve import EvolveConfig
 
 CONDITIONS = ("flat", "random", "walk_k123", "prim_k12", "prim_k123")
@@ -34,7 +34,7 @@ class ReproduceError(ValueError):
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ReproduceConfig:
     sweep: collect.SweepConfig = dataclasses.field(default_factory=lambda: collect.preset("paper"))
-    walk_data: collect.WalkDataConfig = dataclasses.field(default_factory=collect.WalkDataConfig)
+    walk_data: walkdata.WalkDataConfig = dataclasses.field(default_factory=walkdata.WalkDataConfig)
     evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
     experiment: experiments.ExperimentConfig = dataclasses.field(default_factory=experiments.ExperimentConfig)
 
@@ -64,14 +64,14 @@ def presets() -> dict[str, ReproduceConfig]:
         # 2-core CPU: a 560-trial sweep, four 60-step random walks, a small EA, 15 walks of 60 steps
         "quick": ReproduceConfig(
             sweep=collect.SweepConfig(directions_deg=(0.0, 180.0), repeats=1, shard_trials=280),
-            walk_data=collect.WalkDataConfig(walk=dataclasses.replace(quick_walk, seed=1), runs=4,
+            walk_data=walkdata.WalkDataConfig(walk=dataclasses.replace(quick_walk, seed=1), runs=4,
                                              runs_per_shard=4, terrain_seed=1),
             evolve=EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6),
                                 refine_steps=100, bins=8, min_count=2),
             experiment=experiments.ExperimentConfig(walk=quick_walk, terrain_seed=0, runs=3)),
         # the paper: 5,600 trials, 8 square walks of 350 steps, the full EA, the 350-step square
         "paper": ReproduceConfig(
-            walk_data=collect.WalkDataConfig(walk=dataclasses.replace(square, seed=1), runs=8,
+            walk_data=walkdata.WalkDataConfig(walk=dataclasses.replace(square, seed=1), runs=8,
                                              runs_per_shard=8, terrain_seed=1),
             experiment=experiments.ExperimentConfig(walk=square, terrain_seed=0, runs=3)),
     }
@@ -106,7 +106,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
     resume = lambda path: (root / path / "config.json").exists()  # noqa: E731
     timed("sweep", lambda: collect.collect_primitives(config.sweep, root / "sweep", resume=resume("sweep"),
                                                        progress=progress))
-    timed("walkdata", lambda: collect.collect_walk(config.walk_data, root / "walkdata",
+    timed("walkdata", lambda: walkdata.collect_walk(config.walk_data, root / "walkdata",
                                                     resume=resume("walkdata"), progress=progress))
     scorers = {}
     for name, (data, features) in FITS.items():
