@@ -19,7 +19,7 @@ import json
 import time
 from pathlib import Path
 
-from foothold import collect, experiments, gait, runs, walk, walkdata
+from foothold import collect, experiments, gait, runs, sim, walk, walkdata
 from foothold.evolve import EvolveConfig
 
 CONDITIONS = ("flat", "random", "walk_k123", "prim_k12", "prim_k123")
@@ -90,6 +90,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
     from foothold.scorer import Scorer
 
     collect.request_deterministic_xla()
+    config = config.with_backend(sim.resolve_backend(config.experiment.walk.backend))  # recorded resolved
     test = experiments.test_terrain(config.experiment)
     experiments.check_fits(config.experiment, test)  # before any stage runs
     root = runs.prepare_run(out, config, kind="reproduce", resume=True)
