@@ -222,8 +222,10 @@ def validate_batch(batch: TrialBatch) -> TrialBatch:
     return TrialBatch(heights, footholds, direction / norm[:, None])
 
 
+@jax.jit
 def _resting_centres(heights, rc):
-    return jax.vmap(foot_surface.centre_heights_at, in_axes=(0, None, 0))(heights, WORLD_CELL, rc)
+    # world by world, as _joint_targets: a world's heights must not depend on its batch
+    return jax.lax.map(lambda xs: foot_surface.centre_heights_at(xs[0], WORLD_CELL, xs[1]), (heights, rc))
 
 
 def resting_heights(heights: np.ndarray, footholds: np.ndarray) -> np.ndarray:
@@ -257,12 +259,18 @@ def _joint_targets(footholds, foot_z, trunk_z, direction, advance, lift, dt):
     advance (T,): trunk position along the direction, m; lift (T, 6): swing height, m.
     Returns ctrl (B, T, 18), the initial joint angles (B, 18) and the IK flag (B, 6) over all T.
     """
-    trunk_xy = advance[None, :, None] * direction[:, None, :]  # (B, T, 2)
-    p_xy = footholds[:, None, :, :] - trunk_xy[:, :, None, :]  # (B, T, 6, 2) trunk frame (yaw 0)
-    p_z = foot_z[:, None, :] + lift[None] - trunk_z[:, None, None]  # (B, T, 6)
-    q, ok = robot.leg_ik(jnp.arange(6), jnp.concatenate([p_xy, p_z[..., None]], axis=-1))
-    q = q.reshape(q.shape[:2] + (18,))
-    return robot.rate_limit(q, q[:, 0], dt), q[:, 0], ok.all(axis=1)
+    def one_world(xs):  # one world at a time: its targets do not depend on the batch around it
+        footholds, foot_z, trunk_z, direction = xs
+        p_xy = footholds[None] - (advance[:, None] * direction[None])[:, None, :]  # (T, 6, 2) trunk frame
+        p_z = foot_z[None] + lift - trunk_z  # (T, 6)
+        q, ok = robot.leg_ik(jnp.arange(6), jnp.concatenate([p_xy, p_z[..., None]], axis=-1))
+        return q.reshape(q.shape[0], 18), ok.all(axis=0)
+
+    # XLA:CPU rounds transcendental functions differently in a vector loop's body and its tail,
+    # so vectorising over worlds made a world's last bit depend on its neighbours, which a
+    # sliding foot turns into millimetres (a trial run alone or in its shard differed by 1.2 mm)
+    q, ok = jax.lax.map(one_world, (footholds, foot_z, trunk_z, direction))
+    return robot.rate_limit(q, q[:, 0], dt), q[:, 0], ok
 
 
 def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
