@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from foothold.bounds import field_error
 from foothold.terrain import TerrainError, validate_cell, validate_heights
 
 # Neighbour offsets (drow, dcol), counter-clockwise from east: E, NE, N, NW, W, SW, S, SE.
@@ -168,16 +169,30 @@ def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
+F_NORM_RANGE = (1e-6, 10.0)  # m: a foot movement K3 can take a direction from, in float32
+
+
 def check_f(f, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
-    """Checks movement vectors ``f`` (batch_shape + (3,)): finite, non-zero; float32 copy."""
-    arr = np.asarray(f, dtype=np.float64)
+    """Checks movement vectors ``f`` (batch_shape + (3,)): finite numbers whose length lies in
+    :data:`F_NORM_RANGE` (m), so that their float32 direction is defined; float32 copy. Errors
+    carry ``field = "f"`` (the configs' and the CLI's name)."""
+    try:
+        arr = np.asarray(f, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise field_error(FeatureError, "f", f"must be numbers ({exc})") from None
     if arr.shape != batch_shape + (3,):
-        raise FeatureError(f"f must have shape {batch_shape + (3,)} (world-frame 3-vectors), "
-                           f"got {arr.shape}")
+        raise field_error(FeatureError, "f", f"must have shape {batch_shape + (3,)} (world-frame "
+                                             f"3-vectors), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise FeatureError("f holds NaN/Inf")
-    if np.any(np.linalg.norm(arr, axis=-1) == 0):
-        raise FeatureError("f = 0 has no direction: K3 is undefined")
+        raise field_error(FeatureError, "f", "holds NaN/Inf")
+    norm = np.linalg.norm(arr, axis=-1)
+    if np.any(norm == 0):
+        raise field_error(FeatureError, "f", "= 0 has no direction: K3 is undefined")
+    low, high = F_NORM_RANGE
+    if np.any((norm < low) | (norm > high)):
+        bad = float(norm[(norm < low) | (norm > high)].flat[0])
+        raise field_error(FeatureError, "f", f"has length {bad:.3g} m; a foot movement must be "
+                                             f"{low:g} to {high:g} m long")
     return arr.astype(np.float32)
 
 

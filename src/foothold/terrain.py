@@ -25,7 +25,16 @@ from typing import NamedTuple
 
 import numpy as np
 
+from foothold.bounds import check_float, check_floats, check_int, check_memory, field_error
+
 DEFAULT_CELL = 0.005  # m, the paper's 5 mm x 5 mm grid map
+
+# Plausible ranges of a terrain for a robot of Ragno's size (docs/design/terrain.md, "Bounds").
+MAX_ABS_HEIGHT = 1.0  # m: |z| beyond this is a unit error (mm read as m) or a corrupt file
+CELL_RANGE = (1e-4, 0.1)  # m: 0.1 mm to 10 cm cells
+MAX_COORDINATE = 1000.0  # m: |origin| (and any query point) within a kilometre of the world origin
+MAX_CELLS = 2**22  # cells of one grid (2048 x 2048: 10 m x 10 m at 5 mm), ~16 MiB of float32
+ROUGH_MAX_SIDE = 4.0  # m: the mock-up's generator does whole-grid work per feature, O(area^2)
 
 
 def cell_of(xy, origin: tuple[float, float], cell: float) -> np.ndarray:
@@ -73,11 +82,19 @@ def validate_cell(cell: float) -> float:
     return cell
 
 
+def check_grid_size(rows: int, cols: int, *, field: str = "size") -> None:
+    """Refuses grids of more than :data:`MAX_CELLS` cells before they are allocated."""
+    if rows * cols > MAX_CELLS:
+        raise field_error(TerrainError, field, f"gives a {rows} x {cols} grid: {rows * cols} cells, "
+                                              f"more than the {MAX_CELLS} a terrain may hold")
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Terrain:
     """A metric height grid. ``z[row, col]`` in metres; row = +y, col = +x; origin = centre of
     cell (0, 0) in the world frame (metres). ``params``: how it was made (generator and its
-    parameters), kept in the file's JSON sidecar."""
+    parameters), kept in the file's JSON sidecar. Heights, cell, origin and size are held to
+    the plausible ranges above (:data:`MAX_ABS_HEIGHT`, :data:`CELL_RANGE`, ...)."""
 
     z: np.ndarray
     cell: float = DEFAULT_CELL
@@ -85,15 +102,20 @@ class Terrain:
     params: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
-        object.__setattr__(self, "z", validate_heights(self.z))
-        object.__setattr__(self, "cell", validate_cell(self.cell))
-        try:
-            ox, oy = (float(v) for v in self.origin)
-        except (TypeError, ValueError) as exc:
-            raise TerrainError(f"origin must be two numbers (x, y) in metres, got {self.origin!r}") from exc
-        if not (np.isfinite(ox) and np.isfinite(oy)):
-            raise TerrainError(f"origin must be finite, got {self.origin!r}")
-        object.__setattr__(self, "origin", (ox, oy))
+        z = validate_heights(self.z)
+        check_grid_size(*z.shape, field="z")
+        peak = float(np.abs(z).max())
+        if peak > MAX_ABS_HEIGHT:
+            r, c = np.unravel_index(int(np.argmax(np.abs(z))), z.shape)
+            raise field_error(TerrainError, "z", f"holds a height of {float(z[r, c]):.6g} m at row {r}, "
+                                                 f"col {c}: terrain heights must lie within "
+                                                 f"+-{MAX_ABS_HEIGHT} m")
+        object.__setattr__(self, "z", z)
+        object.__setattr__(self, "cell", check_float(validate_cell(self.cell), "cell", error=TerrainError,
+                                                     low=CELL_RANGE[0], high=CELL_RANGE[1]))
+        origin = check_floats(self.origin, "origin", 2, error=TerrainError, low=-MAX_COORDINATE,
+                              high=MAX_COORDINATE)
+        object.__setattr__(self, "origin", origin)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -225,19 +247,12 @@ def _primitive_profile(kind: str, u: np.ndarray, v: np.ndarray, height: float) -
 def validate_primitive(kind: str, height: float, rotation_deg: float) -> tuple[str, float, int]:
     """Checks a primitive variant; returns (kind, height m, rotation in {0, 45, ..., 315})."""
     if kind not in PRIMITIVES:
-        raise TerrainError(f"unknown primitive {kind!r}; expected one of {PRIMITIVES}")
-    try:
-        height = float(height)
-        rotation = float(rotation_deg)
-    except (TypeError, ValueError) as exc:
-        raise TerrainError(f"primitive height and rotation must be numbers ({exc})") from exc
-    if not np.isfinite(height) or height < 0 or height > MAX_PRIMITIVE_HEIGHT + 1e-9:
-        raise TerrainError(
-            f"primitive height must lie in [0, {MAX_PRIMITIVE_HEIGHT}] m, got {height}"
-        )
+        raise field_error(TerrainError, "primitive", f"{kind!r} is unknown; expected one of {PRIMITIVES}")
+    height = check_float(height, "height", error=TerrainError, low=0.0, high=MAX_PRIMITIVE_HEIGHT + 1e-9)
+    rotation = check_float(rotation_deg, "rotation", error=TerrainError, low=-3600.0, high=3600.0)
     steps = rotation / 45.0
-    if not np.isfinite(rotation) or abs(steps - round(steps)) > 1e-9:
-        raise TerrainError(f"primitive rotation must be a multiple of 45 deg, got {rotation_deg}")
+    if abs(steps - round(steps)) > 1e-9:
+        raise field_error(TerrainError, "rotation", f"must be a multiple of 45 deg, got {rotation_deg}")
     return kind, min(height, MAX_PRIMITIVE_HEIGHT), int(round(steps)) % 8 * 45
 
 
@@ -273,7 +288,10 @@ def primitive_grid() -> list[tuple[str, float, int]]:
 
 # --- file I/O: .npy heights + JSON sidecar ---------------------------------------------------
 
-TERRAIN_FORMAT = "foothold-terrain/1"
+# /2: the sidecar's sha256 covers the whole sidecar (cell, origin, dtype, shape, params...) and
+# the heights; /1 covered the heights only, so an edited cell size went unnoticed.
+TERRAIN_FORMAT = "foothold-terrain/2"
+_HEIGHT_DTYPE = "float32"
 
 
 def _sidecar_path(path: str | Path) -> tuple[Path, Path]:
@@ -283,52 +301,101 @@ def _sidecar_path(path: str | Path) -> tuple[Path, Path]:
     return path.with_suffix(".npy"), path.with_suffix(".json")
 
 
-def _digest(z: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(z, dtype=np.float32).tobytes()).hexdigest()
+def _digest(meta: dict, z: np.ndarray) -> str:
+    """sha256 of the sidecar's canonical JSON (without its own sha256) followed by the heights'
+    bytes (C order, float32)."""
+    from foothold.runs import to_jsonable
+
+    covered = {k: v for k, v in meta.items() if k != "sha256"}
+    text = json.dumps(to_jsonable(covered), sort_keys=True, separators=(",", ":"))
+    digest = hashlib.sha256(text.encode())
+    digest.update(b"\0")
+    digest.update(np.ascontiguousarray(z, dtype=np.float32).tobytes())
+    return digest.hexdigest()
 
 
 def save_terrain(path: str | Path, terrain: Terrain) -> Path:
     """Writes ``PATH.npy`` (float32 heights, m) and its ``PATH.json`` sidecar (cell, origin,
-    shape, units, generator parameters, sha256 of the heights), each atomically. Returns the .npy
-    path. An interrupted save leaves a pair whose checksum no longer matches: load refuses it."""
-    from foothold.runs import atomic_write_bytes, atomic_write_json
+    dtype, shape, units, generator parameters, sha256 of sidecar and heights), each atomically.
+    Returns the .npy path. An interrupted save leaves a pair whose checksum no longer matches:
+    load refuses it."""
+    from foothold.runs import atomic_write_bytes, atomic_write_json, check_out_file
 
     npy, sidecar = _sidecar_path(path)
+    for target in (npy, sidecar):
+        check_out_file(target, (target.suffix,))
     buf = io.BytesIO()
     np.save(buf, terrain.z, allow_pickle=False)
     meta = {
-        "format": TERRAIN_FORMAT, "units": "m", "dtype": "float32",
+        "format": TERRAIN_FORMAT, "units": "m", "dtype": _HEIGHT_DTYPE,
         "cell": terrain.cell, "origin": list(terrain.origin), "shape": list(terrain.shape),
         "layout": "z[row, col], row = +y, col = +x, origin = world (x, y) of cell (0, 0) centre",
         "z_min": float(terrain.z.min()), "z_max": float(terrain.z.max()),
-        "sha256": _digest(terrain.z), "params": terrain.params,
+        "params": terrain.params,
     }
+    meta["sha256"] = _digest(meta, terrain.z)
     atomic_write_bytes(npy, buf.getvalue())
     atomic_write_json(sidecar, meta)
     return npy
 
 
+def _read_sidecar(sidecar: Path) -> dict:
+    try:
+        meta = json.loads(sidecar.read_text())
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise TerrainError(f"{sidecar} is not readable JSON ({exc})") from exc
+    if not isinstance(meta, dict) or meta.get("units") != "m":
+        raise TerrainError(f"{sidecar} is not a {TERRAIN_FORMAT} sidecar in metres")
+    if meta.get("format") == "foothold-terrain/1":
+        raise TerrainError(f"{sidecar} is a foothold-terrain/1 sidecar, whose checksum does not cover "
+                           f"its cell size and origin; make the terrain again (foothold terrain make) "
+                           f"or re-save a trusted copy with foothold.terrain.save_terrain")
+    if meta.get("format") != TERRAIN_FORMAT:
+        raise TerrainError(f"{sidecar} is not a {TERRAIN_FORMAT} sidecar in metres")
+    if meta.get("dtype") != _HEIGHT_DTYPE:
+        raise TerrainError(f"{sidecar} says dtype {meta.get('dtype')!r}; terrain heights are {_HEIGHT_DTYPE} metres")
+    shape = meta.get("shape")
+    if not (isinstance(shape, list) and len(shape) == 2):
+        raise TerrainError(f"{sidecar}: shape must be [rows, cols], got {shape!r}")
+    rows, cols = (check_int(n, "shape", error=TerrainError, low=3) for n in shape)
+    check_grid_size(rows, cols, field="shape")
+    if not isinstance(meta.get("sha256"), str):
+        raise TerrainError(f"{sidecar} holds no sha256 checksum")
+    return meta
+
+
 def load_terrain(path: str | Path) -> Terrain:
-    """Reads a terrain written by :func:`save_terrain` (``PATH.npy`` or ``PATH.json``)."""
+    """Reads a terrain written by :func:`save_terrain` (``PATH.npy`` or ``PATH.json``).
+
+    Refused with :class:`TerrainError`: a missing file, a sidecar of another format, heights of
+    another dtype than the sidecar's (float32), another shape, a checksum that does not match
+    the sidecar and heights together, and heights, cell or origin outside the plausible ranges
+    of :class:`Terrain`. Nothing is written."""
     npy, sidecar = _sidecar_path(path)
     if not npy.is_file():
         raise TerrainError(f"terrain heights {npy} not found")
     if not sidecar.is_file():
         raise TerrainError(f"terrain sidecar {sidecar} not found (cell size and origin live there)")
+    meta = _read_sidecar(sidecar)
     try:
-        meta = json.loads(sidecar.read_text())
-        z = np.load(npy, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+        z = np.load(npy, allow_pickle=False, mmap_mode="r")  # header first: dtype and shape
+    except (OSError, ValueError, EOFError) as exc:
         raise TerrainError(f"cannot read terrain {npy}: {exc}") from exc
-    if not isinstance(meta, dict) or meta.get("format") != TERRAIN_FORMAT or meta.get("units") != "m":
-        raise TerrainError(f"{sidecar} is not a {TERRAIN_FORMAT} sidecar in metres")
-    if list(z.shape) != list(meta.get("shape", [])):
-        raise TerrainError(f"{npy} holds a {list(z.shape)} grid but {sidecar} says {meta.get('shape')}")
-    z = validate_heights(z, name=str(npy))
-    if meta.get("sha256") != _digest(z):
+    if not isinstance(z, np.ndarray):
+        raise TerrainError(f"{npy} holds no single height array")
+    if z.dtype != np.dtype(_HEIGHT_DTYPE):
+        raise TerrainError(f"{npy} holds {z.dtype} heights but its sidecar says {_HEIGHT_DTYPE} metres; "
+                           f"convert them to float32 metres and save the terrain again")
+    if list(z.shape) != meta["shape"]:
+        raise TerrainError(f"{npy} holds a {list(z.shape)} grid but {sidecar} says {meta['shape']}")
+    z = np.array(z)  # off the memory map before anything is checked
+    if meta["sha256"] != _digest(meta, z):
         raise TerrainError(f"{npy} does not match its sidecar {sidecar} (checksum differs)")
-    return Terrain(z=z, cell=meta.get("cell"), origin=tuple(meta.get("origin", ())),
-                   params=meta.get("params") or {})
+    params = meta.get("params") or {}
+    if not isinstance(params, dict):
+        raise TerrainError(f"{sidecar}: params must be a JSON object, got {type(params).__name__}")
+    return Terrain(z=validate_heights(z, name=str(npy)), cell=meta.get("cell"), origin=meta.get("origin"),
+                   params=params)
 
 
 def load_png(path: str | Path, vertical_scale: float, cell: float = DEFAULT_CELL,
@@ -413,17 +480,18 @@ def rough_terrain(seed: int = 0, size: tuple[float, float] = (1.6, 1.6), *,
     """A seeded rough-terrain mock-up (paper §5) of ``size`` = (x, y) metres centred on the world
     origin. 1.6 m x 1.6 m holds a 1 m x 1 m square walk around its centre with the robot's
     footprint (33 x 30 cm) inside the map."""
-    cell = validate_cell(cell)
-    try:
-        sx, sy = (float(v) for v in size)
-    except (TypeError, ValueError) as exc:
-        raise TerrainError(f"size must be (x, y) in metres, got {size!r}") from exc
-    if not (sx >= 2 * cell and sy >= 2 * cell) or not np.isfinite(sx + sy):
-        raise TerrainError(f"rough terrain of {size} m is smaller than 3 x 3 cells of {cell} m")
+    cell = check_float(validate_cell(cell), "cell", error=TerrainError, low=CELL_RANGE[0], high=CELL_RANGE[1])
+    seed = check_int(seed, "seed", error=TerrainError, low=0, high=2**32 - 1)
+    sx, sy = check_floats(size, "size", 2, error=TerrainError, low=0.0, high=ROUGH_MAX_SIDE)
+    if not (sx >= 2 * cell and sy >= 2 * cell):
+        raise field_error(TerrainError, "size", f"of {size} m is smaller than 3 x 3 cells of {cell} m")
     if not (config.z_max > 0 > config.z_min):
         raise TerrainError(f"need z_max > 0 > z_min, got {config.z_max}, {config.z_min}")
-    rng = np.random.default_rng(seed)
     cols, rows = int(round(sx / cell)) + 1, int(round(sy / cell)) + 1
+    check_grid_size(rows, cols)
+    # about a dozen float64 whole-grid arrays live at once while features are composed
+    check_memory(12 * 8 * rows * cols, "size", f"a rough terrain of {rows} x {cols} cells", error=TerrainError)
+    rng = np.random.default_rng(seed)
     x = (np.arange(cols) - (cols - 1) / 2) * cell  # m, world frame, centred on the origin
     y = (np.arange(rows) - (rows - 1) / 2) * cell
     xx, yy = np.meshgrid(x, y)
@@ -492,8 +560,11 @@ class TerrainMakeConfig:
 
     def __post_init__(self):
         if self.kind not in ("rough", "primitive"):
-            raise TerrainError(f"unknown terrain kind {self.kind!r}; expected 'rough' or 'primitive'")
-        validate_cell(self.cell)
+            raise field_error(TerrainError, "kind", f"{self.kind!r} is unknown; expected 'rough' or 'primitive'")
+        check_int(self.seed, "seed", error=TerrainError, low=0, high=2**32 - 1)
+        check_floats(self.size, "size", 2, error=TerrainError, low=0.0, high=ROUGH_MAX_SIDE)
+        check_float(validate_cell(self.cell), "cell", error=TerrainError, low=CELL_RANGE[0], high=CELL_RANGE[1])
+        validate_primitive(self.primitive, self.height, self.rotation)
 
 
 def make_terrain(config: TerrainMakeConfig) -> Terrain:
