@@ -30,10 +30,11 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from foothold import dataset, runs, sim, terrain, trials
+from foothold import bounds, dataset, runs, sim, terrain, trials
 from foothold.status import STATUS
 
 N_FEET = dataset.N_FEET
+MAX_SEED = 2**32 - 1  # seeds are 32-bit, for numpy and JAX alike
 
 
 class SweepConfigError(ValueError):
@@ -60,16 +61,16 @@ class SweepConfig:
 
     def __post_init__(self) -> None:
         n_grid = len(terrain.primitive_grid())
-        if self.n_variants is not None and not 1 <= self.n_variants <= n_grid:
-            raise SweepConfigError(f"n_variants must be in 1..{n_grid} or None, got {self.n_variants}")
-        if not self.directions_deg or not all(math.isfinite(d) for d in self.directions_deg):
-            raise SweepConfigError(f"directions_deg must be finite and non-empty, got {self.directions_deg}")
-        if self.repeats < 1:
-            raise SweepConfigError(f"repeats must be >= 1, got {self.repeats}")
-        if not 0.0 < self.offset_extent <= 0.05:
-            raise SweepConfigError(f"offset_extent must be in (0, 0.05] m, got {self.offset_extent}")
-        if self.shard_trials < 1:
-            raise SweepConfigError(f"shard_trials must be >= 1, got {self.shard_trials}")
+        err = SweepConfigError
+        bounds.check_int(self.seed, "seed", error=err, low=0, high=MAX_SEED)
+        if self.n_variants is not None:
+            bounds.check_int(self.n_variants, "n_variants", error=err, low=1, high=n_grid)
+        bounds.check_floats(self.directions_deg, "directions_deg", (1, 360), error=err, low=-360.0, high=360.0)
+        bounds.check_int(self.repeats, "repeats", error=err, low=1, high=10_000)
+        bounds.check_float(self.offset_extent, "offset_extent", error=err, low=0.0, high=0.05, low_open=True)
+        bounds.check_int(self.shard_trials, "shard_trials", error=err, low=1, high=65_536)
+        # the plan holds ~40 float64 numbers per trial while it is drawn (offsets of six feet...)
+        bounds.check_memory(self.n_trials * 40 * 8, "repeats", f"a plan of {self.n_trials} trials", error=err)
 
     @property
     def n_trials(self) -> int:
@@ -260,16 +261,59 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _kept_records(out: Path, manifest: dict[str, Any]) -> list[dict[str, Any]]:
-    """Shard records of an earlier run whose files still match their checksum."""
-    kept = []
-    for rec in manifest.get("shards", []):
+def _kept_records(out: Path, manifest: dict[str, Any], n_shards: int) -> list[dict[str, Any]]:
+    """Shard records of an earlier run worth keeping: well formed (dataset.record_problem), the
+    first record of each index, and a file that still matches its checksum. Anything else is
+    recomputed, so a manifest that lost or doubled a record is repaired by a resume."""
+    kept: dict[int, dict[str, Any]] = {}
+    records = manifest.get("shards", [])
+    for rec in records if isinstance(records, list) else []:
+        if dataset.record_problem(rec, n_shards) or rec["index"] in kept:
+            continue
         path = out / rec["name"]
-        if path.exists() and dataset.file_sha256(path) == rec["sha256"]:
-            kept.append(rec)
-    return kept
+        if path.is_file() and dataset.file_sha256(path) == rec["sha256"]:
+            kept[rec["index"]] = rec
+    return [kept[i] for i in sorted(kept)]
 
 
+def _resumable(config: SweepConfig) -> Callable[[Path], None]:
+    """prepare_run's check of a folder to resume: its manifest (if any) is readable and comes
+    from this config and engine."""
+    config_hash, engine = runs.config_hash(config), sim.engine(config.trial.backend)
+
+    def check(out: Path) -> None:
+        if not (out / dataset.MANIFEST_NAME).exists():
+            return
+        old = dataset.read_manifest(out)
+        if old.get("config_hash") != config_hash:
+            raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {config_hash}")
+        # manifests older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not
+        old_engine = old.get("engine", sim.engine("c") if old.get("backend") == "c" else "mjx-jax (stock collider)")
+        if old_engine != engine:
+            raise runs.RunError(f"{out}: its shards came from engine {old_engine!r}, this run uses "
+                                f"{engine!r}; start a new sweep folder")
+
+    return check
+
+
+def _with_shard(config: SweepConfig, record: dataset.ShardRecord, timing: dict[str, Any]):
+    """The manifest change that lists one new shard (dataset.update_manifest)."""
+    def change(manifest: dict[str, Any]) -> dict[str, Any]:
+        others = [r for r in manifest["shards"] if r["index"] != record.index]
+        manifest["shards"] = sorted([*others, record._asdict()], key=lambda r: r["index"])
+        manifest["timing"] = {**manifest.get("timing", {}), record.name: timing}
+        return _with_counts(config, manifest)
+
+    return change
+
+
+def _with_counts(config: SweepConfig, manifest: dict[str, Any]) -> dict[str, Any]:
+    manifest["counts"] = dataset.summarise_counts(manifest["shards"])
+    manifest["complete"] = len(manifest["shards"]) == config.n_shards
+    return manifest
+
+
+@runs.locked_stage
 def collect_primitives(
     config: SweepConfig | str,
     out: str | os.PathLike,
@@ -291,29 +335,25 @@ def collect_primitives(
     config = preset(config) if isinstance(config, str) else config
     if not isinstance(config, SweepConfig):
         raise SweepConfigError(f"config must be a SweepConfig or a preset name, got {type(config).__name__}")
-    if max_shards is not None and max_shards < 0:
-        raise SweepConfigError(f"max_shards must be >= 0, got {max_shards}")
+    if max_shards is not None:
+        bounds.check_int(max_shards, "max_shards", error=SweepConfigError, low=0)
     deterministic_xla = request_deterministic_xla()  # before resolve_backend starts JAX
     config = resolve_backend(config, backend)
     plan = plan_sweep(config)  # host-side, before any compilation
-    out = runs.prepare_run(out, config, kind="sweep", resume=resume, refuse_rerun=True)
+    out = runs.prepare_run(out, config, kind="sweep", resume=resume, refuse_rerun=True,
+                           check=_resumable(config))
     run_batch = run_batch or trials.run_trials
 
+    # From here on the folder's lock is held (runs.locked_stage): the manifest is this run's.
     manifest = _new_manifest(config, json.loads((out / "meta.json").read_text()))
     manifest["xla_gpu_deterministic_ops"] = deterministic_xla
-    manifest_path = out / dataset.MANIFEST_NAME
-    if resume and manifest_path.exists():
+    if resume and (out / dataset.MANIFEST_NAME).exists():
         old = dataset.read_manifest(out)
-        if old.get("config_hash") != manifest["config_hash"]:
-            raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {manifest['config_hash']}")
-        # manifests older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not
-        old_engine = old.get("engine", sim.engine("c") if old.get("backend") == "c" else "mjx-jax (stock collider)")
-        if old_engine != manifest["engine"]:
-            raise runs.RunError(f"{out}: its shards came from engine {old_engine!r}, this run uses "
-                                f"{manifest['engine']!r}; start a new sweep folder")
-        manifest["shards"] = _kept_records(out, old)
+        manifest["shards"] = _kept_records(out, old, config.n_shards)
         kept = {r["name"] for r in manifest["shards"]}
-        manifest["timing"] = {k: v for k, v in old.get("timing", {}).items() if k in kept}
+        old_timing = old.get("timing") if isinstance(old.get("timing"), dict) else {}
+        manifest["timing"] = {k: v for k, v in old_timing.items() if k in kept}
+    dataset.write_manifest(out, _with_counts(config, manifest))
     done = {int(r["index"]) for r in manifest["shards"]}
     todo = [i for i in range(config.n_shards) if i not in done]
     if max_shards is not None:
@@ -334,19 +374,13 @@ def collect_primitives(
             result = run_batch(batch, config.trial)
             seconds = time.perf_counter() - tic
             record = dataset.write_shard(out, index, shard_arrays(plan, rows, valid, batch, result))
-            manifest["shards"] = sorted([*manifest["shards"], record._asdict()], key=lambda r: r["index"])
-            manifest["timing"][record.name] = {"seconds": round(seconds, 3), "trials": config.shard_trials,
-                                               "env_steps": int(result.steps_simulated)}
-            manifest["counts"] = dataset.summarise_counts(manifest["shards"])
-            manifest["complete"] = len(manifest["shards"]) == config.n_shards
-            dataset.write_manifest(out, manifest)
+            timing = {"seconds": round(seconds, 3), "trials": config.shard_trials,
+                      "env_steps": int(result.steps_simulated)}
+            manifest = dataset.update_manifest(out, _with_shard(config, record, timing))
             bar.update(record.n_valid)
             bar.set_postfix(shard=f"{len(manifest['shards'])}/{config.n_shards}",
                             nonfinite=manifest["counts"]["status"].get(nonfinite_code, 0))
 
-    manifest["counts"] = dataset.summarise_counts(manifest["shards"])
-    manifest["complete"] = len(manifest["shards"]) == config.n_shards
-    dataset.write_manifest(out, manifest)
     if manifest["complete"] and figures:
         write_figures(out)
     return out

@@ -2,8 +2,11 @@
 
 A sweep writes fixed-size ``.npz`` shards of per-trial arrays plus a ``manifest.json`` (schema
 with units, config hash, seed, versions, backend, per-shard sha256, counts). :func:`load_samples`
-verifies every checksum and returns one flat array per field with one row per foot sample
-(K1..K4, slippage, status, primitive, leg...). Their reduction to the pf points of learning is
+checks the manifest (:func:`check_manifest`: shard count, unique indices, counts that add up),
+verifies every listed file and its checksum, compares each shard's content with its record, and
+returns one flat array per field with one row per foot sample (K1..K4, slippage, status,
+primitive, leg...). The manifest is only ever rewritten read-modify-write under the run folder's
+lock (:func:`update_manifest`). The samples' reduction to the pf points of learning is
 ``foothold.cells``.
 """
 
@@ -13,9 +16,10 @@ import hashlib
 import io
 import json
 import os
+import re
 import zipfile
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple
 
 import numpy as np
 
@@ -170,24 +174,28 @@ def nonfinite_samples(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
     return bad
 
 
+def shard_record(index: int, data: bytes, checked: Mapping[str, np.ndarray]) -> ShardRecord:
+    """The manifest record of shard ``index``: its encoded bytes and checked arrays."""
+    valid = checked["trial"] >= 0
+    codes, counts = np.unique(checked["status"][valid], return_counts=True)
+    return ShardRecord(
+        index=index,
+        name=shard_name(index),
+        sha256=hashlib.sha256(data).hexdigest(),
+        n_trials=int(checked["trial"].shape[0]),
+        n_valid=int(valid.sum()),
+        status_counts={str(int(c)): int(n) for c, n in zip(codes, counts)},
+        n_nonfinite=int(nonfinite_samples(checked)[valid].sum()),
+    )
+
+
 def write_shard(run_dir: str | os.PathLike, index: int, arrays: Mapping[str, np.ndarray]) -> ShardRecord:
     """Validates and atomically writes shard ``index``; returns its manifest record."""
     n_trials = int(np.asarray(arrays["trial"]).shape[0]) if "trial" in arrays else -1
     checked = validate_shard_arrays(arrays, n_trials)
     data = encode_shard(checked)
-    name = shard_name(index)
-    runs.atomic_write_bytes(Path(run_dir) / name, data)
-    valid = checked["trial"] >= 0
-    codes, counts = np.unique(checked["status"][valid], return_counts=True)
-    return ShardRecord(
-        index=index,
-        name=name,
-        sha256=hashlib.sha256(data).hexdigest(),
-        n_trials=n_trials,
-        n_valid=int(valid.sum()),
-        status_counts={str(int(c)): int(n) for c, n in zip(codes, counts)},
-        n_nonfinite=int(nonfinite_samples(checked)[valid].sum()),
-    )
+    runs.atomic_write_bytes(Path(run_dir) / shard_name(index), data)
+    return shard_record(index, data, checked)
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -195,17 +203,26 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 
 def read_shard(run_dir: str | os.PathLike, record: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """Reads one shard after checking its sha256 against the manifest record."""
+    """Reads one shard after checking its sha256 against the manifest record, then checks that
+    its content agrees with the record (rows, real trials, status counts, non-finite samples)."""
     path = Path(run_dir) / record["name"]
-    if not path.exists():
+    if not path.is_file():
         raise DatasetError(f"shard {path} listed in the manifest is missing")
     data = path.read_bytes()
     digest = hashlib.sha256(data).hexdigest()
     if digest != record["sha256"]:
         raise DatasetError(f"shard {path} is corrupt: sha256 {digest} != manifest {record['sha256']}")
-    with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-        arrays = {name: npz[name] for name in npz.files}
-    return validate_shard_arrays(arrays, int(record["n_trials"]))
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise DatasetError(f"shard {path} is not a readable .npz ({exc})") from exc
+    checked = validate_shard_arrays(arrays, int(record["n_trials"]))
+    actual = shard_record(int(record["index"]), data, checked)._asdict()
+    differ = [k for k in ("n_valid", "status_counts", "n_nonfinite") if actual[k] != record[k]]
+    if differ:
+        raise DatasetError(f"shard {path}: the manifest's {', '.join(differ)} do not match its content")
+    return checked
 
 
 def summarise_counts(records: list[Mapping[str, Any]]) -> dict[str, Any]:
@@ -228,17 +245,99 @@ def write_manifest(run_dir: str | os.PathLike, manifest: Mapping[str, Any]) -> N
     runs.atomic_write_json(Path(run_dir) / MANIFEST_NAME, dict(manifest))
 
 
+def update_manifest(run_dir: str | os.PathLike,
+                    change: Callable[[dict[str, Any]], dict[str, Any]]) -> dict[str, Any]:
+    """Read-modify-write of ``manifest.json``: reads it from disk, applies ``change`` and writes
+    the result atomically, all under the run folder's lock, which this process must hold (a
+    manifest is never rewritten from a stale copy of another writer)."""
+    if not runs.RunLock.holds(run_dir):
+        raise runs.RunError(f"{run_dir}: the manifest may only change under the run folder's lock")
+    manifest = change(read_manifest(run_dir))
+    write_manifest(run_dir, manifest)
+    return manifest
+
+
 def read_manifest(run_dir: str | os.PathLike) -> dict[str, Any]:
     path = Path(run_dir) / MANIFEST_NAME
-    if not path.exists():
+    if not path.is_file():
         raise DatasetError(f"{run_dir} holds no {MANIFEST_NAME}: not a dataset run folder")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatasetError(f"{path} is not valid JSON: {exc}") from exc
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{path} does not hold a JSON object")
     if manifest.get("format") != DATASET_FORMAT:
         raise DatasetError(f"{path} has format {manifest.get('format')!r}, expected {DATASET_FORMAT!r}")
     return manifest
+
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def _is_count(value: Any, low: int = 0) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def record_problem(record: Any, n_shards: int) -> str | None:
+    """Why a manifest's shard record cannot be trusted, or None when it is well formed: known
+    keys and types, index inside the sweep, the file name of that index (never a path), a
+    sha256, counts that add up to the record's real trials."""
+    if not isinstance(record, dict) or set(record) != set(ShardRecord._fields):
+        return f"a shard record must have exactly the keys {list(ShardRecord._fields)}"
+    index, n_trials, n_valid = record["index"], record["n_trials"], record["n_valid"]
+    if not (_is_count(index) and index < n_shards):
+        return f"shard index {index!r} is not in 0..{n_shards - 1}"
+    if record["name"] != shard_name(index):
+        return f"shard {index} is named {record['name']!r}, expected {shard_name(index)!r}"
+    if not (isinstance(record["sha256"], str) and _SHA256.fullmatch(record["sha256"])):
+        return f"shard {index} has no sha256 checksum"
+    if not (_is_count(n_trials, 1) and _is_count(n_valid, 1) and n_valid <= n_trials):
+        return f"shard {index}: n_trials {n_trials!r} / n_valid {n_valid!r} are not 1 <= n_valid <= n_trials"
+    status = record["status_counts"]
+    if not (isinstance(status, dict) and all(isinstance(k, str) and _is_count(v) for k, v in status.items())
+            and sum(status.values()) == n_valid * N_FEET):
+        return f"shard {index}: status counts do not add up to {n_valid} trials x {N_FEET} feet"
+    if not (_is_count(record["n_nonfinite"]) and record["n_nonfinite"] <= n_valid * N_FEET):
+        return f"shard {index}: n_nonfinite {record['n_nonfinite']!r} exceeds its samples"
+    return None
+
+
+def check_manifest(manifest: Mapping[str, Any], where: str | os.PathLike = "manifest") -> list[dict[str, Any]]:
+    """Checks a manifest read by :func:`read_manifest` and returns its shard records in index
+    order, or raises :class:`DatasetError`: a positive shard count, well-formed records with
+    unique indices, ``complete`` true only when every shard is listed, ``counts`` equal to the
+    records' totals, and the trial total of a complete sweep."""
+    n_shards = manifest.get("n_shards")
+    if not _is_count(n_shards, 1):
+        raise DatasetError(f"{where}: n_shards must be a positive integer, got {n_shards!r}")
+    records = manifest.get("shards")
+    if not isinstance(records, list):
+        raise DatasetError(f"{where}: shards must be a list of records")
+    for record in records:
+        problem = record_problem(record, n_shards)
+        if problem:
+            raise DatasetError(f"{where}: {problem}")
+    indices = [r["index"] for r in records]
+    if len(set(indices)) != len(indices):
+        twice = sorted({i for i in indices if indices.count(i) > 1})
+        raise DatasetError(f"{where}: shard(s) {twice} are listed more than once")
+    complete = manifest.get("complete")
+    if not isinstance(complete, bool):
+        raise DatasetError(f"{where}: complete must be true or false, got {complete!r}")
+    if complete and len(records) != n_shards:
+        raise DatasetError(f"{where} says complete but lists {len(records)} of {n_shards} shards; "
+                           f"resume the sweep with --resume to recompute the missing ones")
+    if manifest.get("counts") != summarise_counts(records):
+        raise DatasetError(f"{where}: its counts do not add up to its shard records")
+    expected = manifest.get("n_trials")
+    if complete and expected is not None and expected != sum(r["n_valid"] for r in records):
+        raise DatasetError(f"{where}: {expected} trials planned, its shards hold "
+                           f"{sum(r['n_valid'] for r in records)}")
+    per_shard = manifest.get("shard_trials")
+    if per_shard is not None and any(r["n_trials"] != per_shard for r in records):
+        raise DatasetError(f"{where}: a shard's row count differs from shard_trials = {per_shard!r}")
+    return sorted(records, key=lambda r: r["index"])
 
 
 def trials_to_samples(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -285,20 +384,26 @@ def trials_to_samples(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]
 
 
 def load_samples(run_dir: str | os.PathLike, *, allow_incomplete: bool = False) -> dict[str, np.ndarray]:
-    """All foot samples of a dataset run folder, checksums verified (contract, see contracts.md).
+    """All foot samples of a dataset run folder, manifest and checksums verified (contract, see
+    contracts.md).
 
     Returns a dict of flat arrays with one row per foot sample (see :data:`SAMPLE_FIELDS` for
     names and units). Non-finite and failed samples are kept and flagged by ``status``; callers
     filter with ``status == 0``. An unfinished sweep is refused unless ``allow_incomplete``.
     """
     manifest = read_manifest(run_dir)
-    if not manifest.get("complete", False) and not allow_incomplete:
-        done, total = len(manifest.get("shards", [])), manifest.get("n_shards")
+    where = Path(run_dir) / MANIFEST_NAME
+    records = check_manifest(manifest, where)
+    if not manifest["complete"] and not allow_incomplete:
         raise DatasetError(
-            f"{run_dir} is an unfinished sweep ({done} of {total} shards); resume it with --resume"
+            f"{run_dir} is an unfinished sweep ({len(records)} of {manifest['n_shards']} shards); "
+            f"resume it with --resume"
         )
-    records = sorted(manifest.get("shards", []), key=lambda r: int(r["index"]))
     if not records:
         raise DatasetError(f"{run_dir} holds no shards yet")
     parts = [trials_to_samples(read_shard(run_dir, rec)) for rec in records]
-    return {name: np.concatenate([p[name] for p in parts], axis=0) for name in parts[0]}
+    samples = {name: np.concatenate([p[name] for p in parts], axis=0) for name in parts[0]}
+    trial_ids = samples["trial"][::N_FEET]
+    if np.unique(trial_ids).size != trial_ids.size:
+        raise DatasetError(f"{where}: a trial appears in more than one shard")
+    return samples

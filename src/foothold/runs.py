@@ -1,16 +1,29 @@
-"""Run folders: resolved config, package versions, device and git revision, atomic writes.
+"""Run folders: one writer at a time, resolved config, versions, device, git revision, atomic writes.
 
-Every stage that writes results does so into ``runs/<name>/``. Before computing, a run writes
-``config.json`` (the resolved, frozen config) and ``meta.json`` (versions, device, git revision,
-start time), so that any figure or dataset can be traced back to the code and settings that made it.
-Writes go through a temporary file in the same folder and ``os.replace``, so an interrupted run
-never leaves a half-written file in place of a good one.
+Every stage that writes results does so into ``runs/<name>/``. Before computing, a run takes the
+folder's lock and writes ``config.json`` (the resolved, frozen config) and ``meta.json`` (versions,
+device, git revision, start time, process id), so that any figure or dataset can be traced back to
+the code and settings that made it. Writes go through a temporary file in the same folder and
+``os.replace``, so an interrupted run never leaves a half-written file in place of a good one.
+
+The lock (:class:`RunLock`) is an ``fcntl.flock`` on ``<folder>/.lock``, held from
+:func:`prepare_run` until the stage that called it returns (stages are wrapped in
+:func:`locked_stage`). The kernel drops a flock when its process dies, however it dies, so a lock
+can never outlive its holder; the file keeps the holder's record (pid, host, start) while held and
+is emptied on a clean release. A second writer is refused at once with :class:`RunLockedError`
+naming the holder; a record left by a killed process (the flock free, the file not emptied) is a
+stale lock, taken over atomically by the flock itself and noted in ``meta.json``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import atexit
+import contextvars
 import datetime as _dt
+import errno
+import fcntl
+import functools
 import hashlib
 import importlib.metadata
 import json
@@ -18,8 +31,9 @@ import os
 import platform
 import subprocess
 import tempfile
+import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
@@ -28,6 +42,19 @@ PACKAGES = ("foothold", "jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax", "opta
 
 class RunError(RuntimeError):
     """A run folder cannot be used as asked (exists with another config, not writable, ...)."""
+
+
+class RunLockedError(RunError):
+    """Another live process holds the run folder's lock; ``holder`` is its record (pid, host...)."""
+
+    exit_code = 75  # sysexits EX_TEMPFAIL: try again once the other run has finished
+
+    def __init__(self, folder: Path, holder: dict[str, Any] | None):
+        self.folder, self.holder = folder, holder
+        who = (f"process {holder.get('pid')} on {holder.get('host')} (since {holder.get('since')})"
+               if holder else "another process (it has not recorded its pid yet)")
+        super().__init__(f"{folder} is in use by {who}; wait for that run to end or stop it, "
+                         f"then run again")
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -53,9 +80,38 @@ def config_hash(config: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def check_out_folder(out: str | os.PathLike) -> Path:
+    """``out`` as a folder that exists or can be made: refuses a path that names a file, lies
+    under a file or under a folder this process cannot write (:class:`RunError`)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunError(f"{out} is a file; --out must name a folder")
+    existing = out
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise RunError(f"{out} lies under {existing}, which is a file; no folder can be made there")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise RunError(f"{existing} is not writable; choose another --out")
+    return out
+
+
+def check_out_file(path: str | os.PathLike, suffixes: tuple[str, ...]) -> Path:
+    """``path`` as a file to write: one of ``suffixes``, not a folder, its folder makeable."""
+    path = Path(path)
+    if path.is_dir():
+        raise RunError(f"{path} is a folder; --out must name a {'/'.join(suffixes)} file")
+    if path.suffix.lower() not in suffixes:
+        raise RunError(f"{path}: --out must end in {' or '.join(suffixes)}")
+    check_out_folder(path.parent)
+    return path
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Writes ``data`` to ``path`` through a temporary file and ``os.replace``."""
     path = Path(path)
+    if path.is_dir():  # os.replace would fail only after the temporary file was written
+        raise IsADirectoryError(errno.EISDIR, "is a folder, expected a file", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -152,32 +208,204 @@ def run_metadata() -> dict[str, Any]:
     }
 
 
+# --- the run folder's lock ------------------------------------------------------------------
+
+LOCK_NAME = ".lock"
+_Stage = TypeVar("_Stage", bound=Callable[..., Any])
+
+
+class RunLock:
+    """An exclusive ``fcntl.flock`` on ``<folder>/.lock`` (see the module docstring).
+
+    Re-entrant within a process: a folder locked already by this process is counted, not locked
+    again (a flock conflicts even with its own process through a second descriptor). ``stale``
+    is the record a dead holder left behind when this lock took the folder over, else None.
+    """
+
+    _held: dict[str, "RunLock"] = {}
+    _guard = threading.Lock()
+
+    def __init__(self, folder: Path, fd: int, stale: dict[str, Any] | None):
+        self.folder, self._fd, self.stale, self._count = folder, fd, stale, 1
+
+    @classmethod
+    def acquire(cls, folder: str | os.PathLike) -> "RunLock":
+        """Locks ``folder`` (which must exist) or raises :class:`RunLockedError` at once."""
+        folder = Path(folder)
+        key = os.path.realpath(folder)
+        with cls._guard:
+            held = cls._held.get(key)
+            if held is not None:
+                held._count += 1
+                return held
+            try:
+                fd = os.open(folder / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            except OSError as exc:
+                raise RunError(f"cannot lock {folder}: {exc.strerror}") from exc
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read_record(fd)
+                os.close(fd)
+                raise RunLockedError(folder, holder) from None
+            except OSError as exc:  # a file system without locks: refuse rather than race
+                os.close(fd)
+                raise RunError(f"cannot lock {folder} ({exc.strerror}); use a local folder") from exc
+            stale = _read_record(fd) or None  # a record left by a holder that never released
+            record = {"pid": os.getpid(), "host": platform.node(),
+                      "since": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+            lock = cls._held[key] = cls(folder, fd, stale)
+            return lock
+
+    def release(self) -> None:
+        """Drops one hold; the last one empties the record and unlocks."""
+        with self._guard:
+            self._count -= 1
+            if self._count > 0 or self._fd < 0:
+                return
+            del self._held[os.path.realpath(self.folder)]
+            fd, self._fd = self._fd, -1
+            try:
+                os.ftruncate(fd, 0)  # empty: released cleanly, not stale
+            finally:
+                os.close(fd)  # closing drops the flock
+
+    @classmethod
+    def holds(cls, folder: str | os.PathLike) -> bool:
+        """Whether this process holds ``folder``'s lock."""
+        return os.path.realpath(folder) in cls._held
+
+
+def _read_record(fd: int) -> dict[str, Any]:
+    try:
+        text = os.pread(fd, 4096, 0).decode("utf-8", "replace").strip()
+        record = json.loads(text) if text else {}
+    except (OSError, ValueError):
+        return {"unreadable": True}
+    return record if isinstance(record, dict) else {"unreadable": True}
+
+
+# Locks taken by prepare_run inside the current locked_stage call, released when it returns.
+_stage_locks: contextvars.ContextVar[list[RunLock] | None] = contextvars.ContextVar(
+    "foothold_stage_locks", default=None)
+
+
+def locked_stage(fn: _Stage) -> _Stage:
+    """Wraps a stage function: run-folder locks its :func:`prepare_run` calls take are held
+    until it returns or raises (nested stages release theirs when they return)."""
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        taken: list[RunLock] = []
+        token = _stage_locks.set(taken)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            _stage_locks.reset(token)
+            for lock in reversed(taken):
+                lock.release()
+
+    return wrapper  # type: ignore[return-value]
+
+
+def lock_run_folder(out: str | os.PathLike) -> RunLock:
+    """Takes ``out``'s lock for the current stage (outside any stage: until the process exits)."""
+    lock = RunLock.acquire(out)
+    taken = _stage_locks.get()
+    if taken is None:
+        atexit.register(lock.release)
+    else:
+        taken.append(lock)
+    return lock
+
+
 def prepare_run(out: str | os.PathLike, config: Any, *, kind: str, resume: bool = False,
-                refuse_rerun: bool = False) -> Path:
-    """Creates (or, with ``resume``, reopens) a run folder and records config and metadata.
+                refuse_rerun: bool = False, check: Callable[[Path], None] | None = None) -> Path:
+    """Locks (see :func:`locked_stage`), creates or, with ``resume``, reopens a run folder and
+    records config and metadata.
 
     A folder that already holds a run of another config is refused, so a rerun never mixes
-    results of different settings. ``kind`` names the stage ("terrain", "sweep", "fit", ...).
+    results of different settings. ``check(out)`` runs under the lock before anything is
+    written (a stage's own checks of what the folder holds); a refused call leaves the folder's
+    files as they were. ``kind`` names the stage ("terrain", "sweep", "fit", ...).
     """
-    out = Path(out)
+    out = check_out_folder(out)
     cfg = {"kind": kind, "config": to_jsonable(config), "config_hash": config_hash(config)}
-    cfg_path = out / "config.json"
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if old.get("config_hash") != cfg["config_hash"] or old.get("kind") != kind:
-            raise RunError(
-                f"{out} already holds a {old.get('kind')!r} run with another config "
-                f"(hash {old.get('config_hash')} != {cfg['config_hash']}); choose a new --out"
-            )
-        if not resume and refuse_rerun:
-            raise RunError(f"{out} already holds this sweep; pass --resume to continue it")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(cfg_path, cfg)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunError(f"cannot make run folder {out}: {exc.strerror}") from exc
+    lock = lock_run_folder(out)
     meta_path = out / "meta.json"
-    meta = run_metadata()
-    if meta_path.exists():
-        old_meta = json.loads(meta_path.read_text())
-        meta["earlier_starts"] = [*old_meta.get("earlier_starts", []),
+    try:  # every check before the first write
+        _check_rerun(out, cfg, kind=kind, resume=resume, refuse_rerun=refuse_rerun)
+        old_meta = _read_json(meta_path) if meta_path.exists() else None
+        if check is not None:
+            check(out)
+    except BaseException:
+        _release_now(lock)
+        raise
+    meta = {**run_metadata(), "pid": os.getpid()}
+    if lock.stale:
+        meta["took_over_stale_lock"] = lock.stale
+    if old_meta is not None:
+        earlier = old_meta.get("earlier_starts", [])
+        meta["earlier_starts"] = [*(earlier if isinstance(earlier, list) else []),
                                   {k: old_meta.get(k) for k in ("started", "git_revision")}]
+    atomic_write_json(out / "config.json", cfg)
     atomic_write_json(meta_path, meta)
     return out
+
+
+def _check_rerun(out: Path, cfg: dict[str, Any], *, kind: str, resume: bool, refuse_rerun: bool) -> None:
+    cfg_path = out / "config.json"
+    if not cfg_path.exists():
+        return
+    old = _read_json(cfg_path)
+    if old.get("config_hash") != cfg["config_hash"] or old.get("kind") != kind:
+        raise RunError(
+            f"{out} already holds a {old.get('kind')!r} run with another config "
+            f"(hash {old.get('config_hash')} != {cfg['config_hash']}); choose a new --out"
+        )
+    if not resume and refuse_rerun:
+        raise RunError(f"{out} already holds this sweep; pass --resume to continue it")
+
+
+def _release_now(lock: RunLock) -> None:
+    """Gives back the hold :func:`lock_run_folder` just took (a refused prepare_run)."""
+    taken = _stage_locks.get()
+    if taken is not None and taken and taken[-1] is lock:
+        taken.pop()
+    lock.release()
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        obj = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunError(f"{path} is not readable JSON ({exc}); move the folder aside or choose a new --out") from exc
+    if not isinstance(obj, dict):
+        raise RunError(f"{path} does not hold a JSON object; choose a new --out")
+    return obj
+
+
+def describe_kept(out: str | os.PathLike) -> str:
+    """One line on what a run folder holds after a stop: shards of a sweep, EA checkpoints of a
+    fit, or its count of finished files."""
+    out = Path(out)
+    if not out.is_dir():
+        return f"nothing was written to {out}"
+    manifest = out / "manifest.json"
+    if manifest.is_file():
+        try:
+            obj = json.loads(manifest.read_text())
+            return (f"{out} keeps {len(obj.get('shards', []))} of {obj.get('n_shards')} shards, "
+                    f"checksummed in manifest.json")
+        except (OSError, ValueError, AttributeError, TypeError):
+            pass
+    checkpoints = sorted((out / "checkpoints").glob("*.npz")) if (out / "checkpoints").is_dir() else []
+    if checkpoints:
+        return f"{out} keeps {len(checkpoints)} EA checkpoint(s) in checkpoints/"
+    files = [p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")]
+    return f"{out} keeps {len(files)} finished file(s) (each written whole or not at all)"
