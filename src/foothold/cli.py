@@ -3,13 +3,42 @@
 Each command group has an ``_add_<group>(subparsers)`` that registers its parser and sets
 ``func`` to a ``_cmd_<name>(args)`` handler; handlers import their stage lazily so that
 ``foothold --help`` stays fast and never compiles anything.
+
+Every failure ends in :func:`main`, in one place, as one line on stderr and an exit code:
+
+====  ===================================================================================
+0     done
+2     a named input error (a bad flag, file, config field; argparse's usage errors too);
+      an error about a config field names the flag that set it
+3     ``score`` / ``run``: answered, and the local map has no admissible foothold
+71    out of memory (MemoryError)
+74    an operating-system error: disk full, permission denied, a path that is not a folder
+75    the run folder is in use by another live process (its pid is named); try again later
+130   interrupted (Ctrl-C, SIGINT); 143: terminated (SIGTERM)
+====  ===================================================================================
+
+After 71, 74, 130 and 143 the line says what the run folder kept (finished shards, EA
+checkpoints, files; every file is written whole or not at all) and the command that continues.
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
+import signal
 import sys
+import threading
 from typing import Callable, Sequence
+
+EXIT_INPUT = 2
+EXIT_MEMORY = 71  # sysexits EX_OSERR
+EXIT_OS = 74  # sysexits EX_IOERR
+EXIT_INTERRUPT = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that a run stops the way Ctrl-C stops it."""
 
 # Registered command groups, in the order they appear in --help.
 _GROUPS: list[Callable[[argparse._SubParsersAction], None]] = []
@@ -68,6 +97,23 @@ def _given(args: argparse.Namespace, *names: str) -> dict:
     return given
 
 
+def _leaf(parser: argparse.ArgumentParser, func: Callable[[argparse.Namespace], int]) -> None:
+    """Sets a command's handler and remembers its parser (to name flags in errors)."""
+    parser.set_defaults(func=func, leaf_parser=parser)
+
+
+def _flag_of(args: argparse.Namespace, field: str | None) -> str | None:
+    """The flag of the command that sets config field ``field`` (by dest or by name), if any."""
+    parser = getattr(args, "leaf_parser", None)
+    if field is None or parser is None:
+        return None
+    for action in parser._actions:
+        names = {action.dest, *(o.lstrip("-").replace("-", "_") for o in action.option_strings)}
+        if action.option_strings and field in names:
+            return action.option_strings[0]
+    return None
+
+
 # Trial backends of foothold.sim.BACKENDS, spelled out so --help never imports the stage
 # (tests/test_sim.py checks that the two agree).
 BACKENDS = ("auto", "c", "mjx", "warp")
@@ -100,20 +146,20 @@ def _add_terrain(sub: argparse._SubParsersAction) -> None:
     flag("--primitive", "primitive: its kind", choices=TERRAIN_PRIMITIVES)
     flag("--height", "primitive: height in metres, 0-0.04", type=float)
     flag("--rotation", "primitive: rotation in degrees, a multiple of 45, counter-clockwise", type=float)
-    make.set_defaults(func=_cmd_terrain_make)
+    _leaf(make, _cmd_terrain_make)
     show = actions.add_parser("show", help="PNGs of a terrain and its K1-K3 feature maps")
     show.add_argument("--terrain", required=True, help="terrain PATH.npy (with its .json)")
     show.add_argument("--out", required=True, help="output folder (a run folder)")
     _config_flags(show, "foothold.terrain_report:TerrainShowConfig")(
         "--f", "foot movement vector for K3, world frame", type=float, nargs=3,
         metavar=("FX", "FY", "FZ"), sep=" ")
-    show.set_defaults(func=_cmd_terrain_show)
+    _leaf(show, _cmd_terrain_show)
     gallery = actions.add_parser("gallery", help="one PNG of the seven ground primitives")
     gallery.add_argument("--out", required=True, help="output PATH.png")
     flag = _config_flags(gallery, "foothold.plots:primitive_gallery")
     flag("--height", "metres", type=float)
     flag("--rotation", "degrees, multiple of 45", type=int, dest="rotation_deg", metavar="ROTATION")
-    gallery.set_defaults(func=_cmd_terrain_gallery)
+    _leaf(gallery, _cmd_terrain_gallery)
 
 
 def _cmd_terrain_make(args: argparse.Namespace) -> int:
@@ -167,7 +213,7 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     prim.add_argument("--max-shards", type=int, default=None,
                       help="compute at most this many new shards, then stop (resumable)")
     prim.add_argument("--no-progress", action="store_true", help="no progress bar")
-    prim.set_defaults(func=_cmd_collect_primitives)
+    _leaf(prim, _cmd_collect_primitives)
 
 
 def _cmd_collect_primitives(args: argparse.Namespace) -> int:
@@ -223,7 +269,7 @@ def _add_fit_score(sub: argparse._SubParsersAction) -> None:
              type=float)
     ea_flag("--seed", "seed of the EA and the held-out split", type=int)
     fit.add_argument("--no-progress", action="store_true", help="no progress bar")
-    fit.set_defaults(func=_cmd_fit)
+    _leaf(fit, _cmd_fit)
 
     score = sub.add_parser("score", help="assess a terrain with a fitted scorer (paper §4.3, eq. (14))")
     score.add_argument("--terrain", required=True, help="terrain .npy (with its .json sidecar)")
@@ -233,7 +279,7 @@ def _add_fit_score(sub: argparse._SubParsersAction) -> None:
     flag("--f", "foot movement in stance fx,fy,fz (world frame, m)", type=_floats)
     flag("--center", "local map centre x,y (m)", type=_floats, text="the terrain's centre")
     flag("--leg", "leg whose workspace excludes cells")
-    score.set_defaults(func=_cmd_score)
+    _leaf(score, _cmd_score)
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
@@ -251,12 +297,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_score(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
     from foothold import score
 
     config = score.ScoreRunConfig(terrain=args.terrain, scorer=args.scorer, **_given(args, "f", "center", "leg"))
-    result = score.score_run(config, args.out)
-    print(f"{args.out}: foothold at local-map cell {result.best_rc[0].tolist()}, Q = {float(result.best_q[0]):.4g}")
-    return 0
+    score.score_run(config, args.out)
+    summary = json.loads((Path(args.out) / "summary.json").read_text())
+    print(f"{args.out}: {summary['message']}")
+    return int(summary["exit_code"])
 
 
 # --- run (the whole pipeline) -------------------------------------------------------------
@@ -282,7 +332,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
          text="the preset's")
     flag("--terrain", "terrain PATH.npy to score", text="the preset's: the checked-in mock-up")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    parser.set_defaults(func=_cmd_run)
+    _leaf(parser, _cmd_run)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -291,10 +341,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from foothold import pipeline
 
+    from foothold import score
+
     config = dataclasses.replace(pipeline.preset(args.preset), **_given(args, "backend", "features", "terrain"))
     summary = pipeline.run_pipeline(config, args.out, resume=args.resume)
     print(json.dumps(summary, indent=2))
-    return 0
+    return 0 if summary["local_map"]["found"] else score.NO_FOOTHOLD_EXIT
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -310,15 +362,63 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = _on_sigterm()
     try:
         return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return _stopped(args, argv, "interrupted (Ctrl-C)", EXIT_INTERRUPT)
+    except Terminated:
+        return _stopped(args, argv, "terminated (SIGTERM)", EXIT_TERMINATED)
+    except MemoryError:
+        return _stopped(args, argv, "out of memory (a size too large for this machine?)", EXIT_MEMORY)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         # Named input errors (TerrainError, ScorerFormatError, RunError, ...) end with a clear
-        # message and exit code 2, not a traceback.
-        print(f"foothold: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 2
+        # message, the flag that set a refused field, and exit code 2 (or the error's own
+        # code, RunLockedError's 75), not a traceback.
+        flag = _flag_of(args, getattr(exc, "field", None))
+        where = f"{flag}: " if flag else ""
+        _say(f"foothold: error: {type(exc).__name__}: {where}{exc}")
+        return int(getattr(exc, "exit_code", EXIT_INPUT))
+    except OSError as exc:
+        what = f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else "")
+        return _stopped(args, argv, f"error: {type(exc).__name__}: {what}", EXIT_OS)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _on_sigterm():
+    """Turns SIGTERM into :class:`Terminated` while a command runs; returns the old handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
+def _stopped(args: argparse.Namespace, argv: list[str], what: str, code: int) -> int:
+    """One line: what stopped the run, what its folder kept, and the command that continues."""
+    out = getattr(args, "out", None)
+    try:
+        from foothold import runs
+
+        kept = runs.describe_kept(out) if out else "nothing was written"
+    except (OSError, ImportError):
+        kept = f"see {out}"
+    again = ["foothold", *argv]
+    if hasattr(args, "resume") and not args.resume:
+        again.append("--resume")
+    _say(f"foothold: {what}; {kept}; to continue, run: {shlex.join(again)}")
+    return code
+
+
+def _say(line: str) -> None:
+    print(" ".join(line.split()), file=sys.stderr)  # always one line
 
 
 if __name__ == "__main__":

@@ -35,11 +35,15 @@ from flax import struct
 
 from foothold import basis, runs
 from foothold.basis import EXP, DecisionSurface, FeatureBounds, Genes
+from foothold.bounds import check_float, check_int, check_ints, check_memory, field_error
 from foothold.cells import PfPoints, cell_means
 from foothold.fitness import FitData, genome_errors, make_fit_data, population_fitness
 
 STRATEGIES = ("paper", "cma_es", "simple_ga", "open_es")
 CELL_WEIGHTS = ("uniform", "count", "sqrt_count")
+MAX_GENES = 256  # structural cap on m; check_fit_size holds m to what the pf points determine
+MAX_BINS = 1024  # per feature; check_fit_size holds bins**d to memory
+MAX_POPULATION = 65_536
 
 
 class EvolveError(ValueError):
@@ -71,26 +75,74 @@ class EvolveConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        err = EvolveError
         if self.strategy not in STRATEGIES:
-            raise EvolveError(f"unknown strategy {self.strategy!r}; choose from {STRATEGIES}")
+            raise field_error(err, "strategy", f"must be one of {STRATEGIES}, got {self.strategy!r}")
         if self.cell_weights not in CELL_WEIGHTS:
-            raise EvolveError(f"cell_weights must be one of {CELL_WEIGHTS}, got {self.cell_weights!r}")
+            raise field_error(err, "cell_weights", f"must be one of {CELL_WEIGHTS}, got {self.cell_weights!r}")
         if self.selection not in ("heldout", "aic"):
-            raise EvolveError(f"selection must be 'heldout' or 'aic', got {self.selection!r}")
-        if self.population < 4 or self.population % 2:
-            raise EvolveError(f"population must be even and >= 4, got {self.population}")
-        if self.generations < 1 or self.chunk < 1:
-            raise EvolveError("generations and chunk must be >= 1")
-        if not self.n_genes or min(self.n_genes) < 1:
-            raise EvolveError(f"n_genes must be positive gene counts, got {self.n_genes}")
-        if not 0.0 <= self.holdout < 1.0:
-            raise EvolveError(f"holdout must be in [0, 1), got {self.holdout}")
+            raise field_error(err, "selection", f"must be 'heldout' or 'aic', got {self.selection!r}")
+        check_int(self.population, "population", error=err, low=4, high=MAX_POPULATION)
+        if self.population % 2:
+            raise field_error(err, "population", f"must be even, got {self.population}")
+        check_int(self.generations, "generations", error=err, low=1, high=1_000_000)
+        check_int(self.chunk, "chunk", error=err, low=1, high=100_000)
+        check_ints(self.n_genes, "n_genes", (1, 64), error=err, low=1, high=MAX_GENES)
+        check_float(self.holdout, "holdout", error=err, low=0.0, high=1.0)
+        if self.holdout == 1.0:
+            raise field_error(err, "holdout", "must be below 1: some pf points must train the fit")
         if self.selection == "heldout" and self.holdout == 0:
-            raise EvolveError("selection 'heldout' needs holdout > 0")
-        if not (self.a_bound > 0 and self.b_max > 0 and 0 <= self.mutation_rate <= 1):
-            raise EvolveError("a_bound and b_max must be > 0, mutation_rate in [0, 1]")
-        if not 0 <= self.elite < self.population or self.tournament < 1:
-            raise EvolveError("elite must be in [0, population) and tournament >= 1")
+            raise field_error(err, "holdout", "must be > 0 for selection 'heldout'")
+        check_float(self.a_bound, "a_bound", error=err, low=0.0, high=100.0, low_open=True)
+        check_float(self.b_max, "b_max", error=err, low=0.0, high=10.0, low_open=True)
+        check_float(self.mutation_rate, "mutation_rate", error=err, low=0.0, high=1.0)
+        check_float(self.crossover_rate, "crossover_rate", error=err, low=0.0, high=1.0)
+        check_int(self.tournament, "tournament", error=err, low=1, high=self.population)
+        check_int(self.elite, "elite", error=err, low=0, high=self.population - 1)
+        check_float(self.relaxed_std, "relaxed_std", error=err, low=0.0, high=1.0, low_open=True)
+        check_int(self.refine_steps, "refine_steps", error=err, low=0, high=1_000_000)
+        check_float(self.refine_lr, "refine_lr", error=err, low=0.0, high=1.0, low_open=True)
+        check_float(self.max_condition, "max_condition", error=err, low=1.0, high=1e300, low_open=True)
+        if isinstance(self.bins, (tuple, list)):
+            check_ints(self.bins, "bins", (1, 3), error=err, low=1, high=MAX_BINS)
+        else:
+            check_int(self.bins, "bins", error=err, low=1, high=MAX_BINS)
+        check_int(self.min_count, "min_count", error=err, low=1, high=1_000_000_000)
+        check_int(self.seed, "seed", error=err, low=0, high=2**32 - 1)
+
+
+def check_fit_size(pf: PfPoints, config: EvolveConfig) -> None:
+    """Refuses, before anything is compiled, candidate gene counts m that the pf points cannot
+    determine (m + 1 coefficients need at least m + 2 training points, one degree of freedom
+    left, else the fit interpolates the points: train error 0, nothing learned) and sizes whose
+    fitness arrays would not fit in memory (``foothold.bounds.memory_budget``)."""
+    k, d = len(pf.mean), len(pf.edges)
+    n_held = int(round(config.holdout * k)) if config.holdout > 0 else 0
+    n_train = k - n_held
+    m = max(config.n_genes)
+    if m + 2 > n_train:
+        raise field_error(EvolveError, "n_genes", (
+            f"m = {m} needs at least {m + 2} training pf points (m + 1 coefficients and one left "
+            f"over); the data give {n_train} ({k} pf points, {n_held} held out, bins {config.bins}, "
+            f"min_count {config.min_count}): choose m <= {max(n_train - 2, 0)} or more, coarser data"))
+    levels = max(len(e) - 1 for e in pf.edges)
+    grid, genes = fit_memory_bytes(d, levels, config.population, m)
+    check_memory(grid + genes, "bins" if grid > genes else "n_genes",
+                 f"the fitness of {config.population} genomes of m = {m} on a {levels}^{d} cell grid",
+                 error=EvolveError)
+
+
+def fit_memory_bytes(d: int, levels: int, population: int, m: int) -> tuple[float, float]:
+    """Bytes the EA's fitness (``foothold.fitness.genome_errors``) holds at its peak for a
+    population of genomes of m genes on a levels**d grid, float64 with XLA's intermediates
+    counted twice, as (per-cell part: the pf grid and the errors on it, per-gene part: the pair
+    products and their grid contraction of ``basis.grid_gram``, the Gram systems)."""
+    n = m + 1
+    pairs = n * (n + 1) / 2
+    cells = float(levels) ** d
+    per_cell = 3 * cells + 3 * population * cells
+    per_gene = population * pairs * (d * levels + 2 * float(levels) ** (d - 1) + levels) + 4 * population * n * n
+    return 2 * 8 * per_cell, 2 * 8 * per_gene
 
 
 # --- the paper's GA on the ask/tell interface ----------------------------------------------
@@ -412,6 +464,7 @@ def fit_pf(
     optax refinement, final float64 least squares on the training cells."""
     if len(pf.edges) != len(bounds.low):
         raise EvolveError(f"pf has {len(pf.edges)} features, bounds {len(bounds.low)}")
+    check_fit_size(pf, config)
     key = jax.random.key(config.seed) if key is None else key
     data = make_fit_data(pf, bounds, holdout=config.holdout, seed=config.seed,
                          cell_weights=config.cell_weights)

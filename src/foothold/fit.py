@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from foothold import evolve, runs
+from foothold.bounds import check_float
 from foothold.evolve import EvolveConfig
 from foothold.scorer import (
     FEATURES, K_DISTANCE, Scorer, ScorerConfig, ScorerFormatError, check_features,
@@ -33,8 +34,9 @@ class FitRunConfig:
         check_features(self.features)
         if not isinstance(self.evolve, EvolveConfig):
             raise ScorerFormatError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
-        if not 0 < self.threshold_quantile <= 1:
-            raise ScorerFormatError(f"threshold_quantile must be in (0, 1], got {self.threshold_quantile}")
+        check_float(self.threshold_quantile, "threshold_quantile", error=ScorerFormatError, low=0.0,
+                    high=1.0, low_open=True)
+        check_float(self.k, "k", error=ScorerFormatError, low=0.0, high=1e6)
 
 
 def samples_matrix(samples, features: tuple[str, ...]):
@@ -47,14 +49,17 @@ def samples_matrix(samples, features: tuple[str, ...]):
     return K, np.asarray(samples["slippage"], np.float64)[ok]
 
 
+@runs.locked_stage
 def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = True) -> Scorer:
-    """Fits a scorer on a dataset run and writes scorer.json, fit.json, pf.npz and Fig. 7."""
+    """Fits a scorer on a dataset run and writes scorer.json, fit.json, pf.npz and Fig. 7.
+    Sizes are checked against the data (``evolve.check_fit_size``) before the run folder is."""
     from foothold import dataset, plots
 
     samples = dataset.load_samples(config.data)
-    out = runs.prepare_run(out, config, kind="fit", resume=True)
     K, r = samples_matrix(samples, config.features)
     pf, bounds = evolve.prepare_pf(K, r, config.evolve)
+    evolve.check_fit_size(pf, config.evolve)
+    out = runs.prepare_run(out, config, kind="fit", resume=True)
     surface = evolve.fit_pf(pf, bounds, config.evolve, checkpoint_dir=out / "checkpoints",
                             progress=progress)
     surface.metadata.update(n_samples=int(len(r)), data=str(config.data))

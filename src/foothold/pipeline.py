@@ -44,7 +44,7 @@ class PipelineConfig:
     f: tuple[float, float, float] = (-0.04, 0.0, 0.0)  # stance foot movement for the maps, m
 
     def __post_init__(self):
-        from foothold import collect, sim
+        from foothold import collect, features, sim
 
         collect.preset(self.sweep)  # SweepConfigError for an unknown preset name
         check_features(self.features)
@@ -52,6 +52,7 @@ class PipelineConfig:
             raise PipelineError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
         if self.backend not in sim.BACKENDS:
             raise PipelineError(f"backend must be one of {sim.BACKENDS}, got {self.backend!r}")
+        features.check_f(self.f)
 
 
 def presets() -> dict[str, PipelineConfig]:
@@ -76,9 +77,11 @@ def preset(name: str) -> PipelineConfig:
     return registry[name]
 
 
+@runs.locked_stage
 def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False,
                  progress: bool = True) -> dict[str, Any]:
-    """Runs every stage into ``out``/{terrain,sweep,fit,score}; returns the summary."""
+    """Runs every stage into ``out``/{terrain,sweep,fit,score}; returns the summary (its
+    ``local_map.found`` is false when the scored local map has no admissible cell)."""
     from foothold import collect, fit, score, terrain_report
     from foothold.terrain import load_terrain
 
@@ -126,7 +129,7 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
         "fit": {k: fit_report["surface"].get(k) for k in ("strategy", "n_genes", "train_mae", "heldout_mae",
                                                     "n_pf_points")},
         "primitive_ranking_holds": fit_report.get("primitive_ranking", {}).get("holds"),
-        "local_map": {k: local.get(k) for k in ("leg", "best_xy", "best_q", "verdict_counts")},
+        "local_map": {k: local.get(k) for k in ("leg", "found", "best_xy", "best_q", "verdict_counts")},
         "seconds": timings,
         "figures": sorted(str(p.relative_to(root)) for p in root.rglob("*.png")),
     }

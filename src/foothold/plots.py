@@ -97,8 +97,10 @@ def feature_map_figure(terrain, maps: Mapping[str, np.ndarray], f, path: str | o
 def primitive_gallery(path: str | os.PathLike, *, height: float = 0.03, rotation_deg: int = 0,
                       cell: float = 0.005) -> None:
     """The seven ground primitives (paper Fig. 5) as 3-D surfaces, one variant each."""
-    from foothold.terrain import PRIMITIVES, primitive
+    from foothold.terrain import PRIMITIVES, primitive, validate_primitive
 
+    runs.check_out_file(path, (".png",))
+    validate_primitive(PRIMITIVES[0], height, rotation_deg)  # before anything is drawn
     fig = plt.figure(figsize=(17, 5.0))
     for i, kind in enumerate(PRIMITIVES):
         z = primitive(kind, height, rotation_deg, cell=cell) * 100  # cm

@@ -1,7 +1,11 @@
 """The ``score`` stage (paper §4.3, eq. (14), Fig. 8): a terrain and a fitted scorer -> Q maps.
 
 Writes the Q map and the verdicts of the whole terrain (K4 = 0: every cell judged as a nominal
-foothold) and the assessment of one leg's 15 x 15 local map around a centre, with its figure.
+foothold) and the assessment of one leg's 15 x 15 local map around a centre, with its figure,
+and ``summary.json``: whether a foothold was found and the one-line answer the CLI prints. A
+local map in which every cell is excluded has no foothold: ``found`` is false, no cell is named
+(``best_rc``, ``best_xy``, ``best_q`` are null) and ``foothold score`` exits with
+:data:`NO_FOOTHOLD_EXIT`, never reporting an excluded cell as the choice.
 """
 
 from __future__ import annotations
@@ -13,7 +17,10 @@ import os
 import numpy as np
 
 from foothold import runs
+from foothold.bounds import check_float, check_floats, field_error
 from foothold.scorer import EXCLUSION, LOCAL_MAP, Assessment, Scorer, ScorerFormatError, local_maps
+
+NO_FOOTHOLD_EXIT = 3  # exit code of `foothold score` when the local map has no admissible cell
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -26,15 +33,23 @@ class ScoreRunConfig:
     trunk_height: float | None = None  # m above the ground at the centre; None: robot.STAND_HEIGHT
 
     def __post_init__(self):
-        from foothold import features, robot
+        from foothold import features, robot, terrain
 
         if self.leg not in robot.LEGS:
-            raise ScorerFormatError(f"unknown leg {self.leg!r}; expected one of {robot.LEGS}")
-        features.check_f(self.f)  # FeatureError for a zero or non-finite movement vector
+            raise field_error(ScorerFormatError, "leg", f"must be one of {robot.LEGS}, got {self.leg!r}")
+        features.check_f(self.f)  # FeatureError for a zero, tiny, huge or non-finite movement vector
+        if self.center is not None:
+            check_floats(self.center, "center", 2, error=ScorerFormatError,
+                         low=-terrain.MAX_COORDINATE, high=terrain.MAX_COORDINATE)
+        if self.trunk_height is not None:
+            check_float(self.trunk_height, "trunk_height", error=ScorerFormatError, low=0.0,
+                        high=0.2, low_open=True)
 
 
+@runs.locked_stage
 def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
-    """Q map of a whole terrain (K4 = 0) and the assessment of one leg's local map (Fig. 8)."""
+    """Q map of a whole terrain (K4 = 0) and the assessment of one leg's local map (Fig. 8).
+    ``found`` of the result (and of summary.json) is false when no cell is admissible."""
     from foothold import features, plots, robot
     from foothold.terrain import load_terrain
 
@@ -68,14 +83,26 @@ def score_run(config: ScoreRunConfig, out: str | os.PathLike) -> Assessment:
     points = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None], heights), axis=-1)
     reachable = np.asarray(robot.reachable_mask(robot.LEGS.index(config.leg), trunk, 0.0, points))
     local = scorer.select(K, k4, reachable[None])
+    found = bool(local.found[0])
+    counts = {name: int((local.verdict[0] == code).sum()) for name, code in EXCLUSION.items()}
+    best_xy = [float(xs[local.best_rc[0, 1]]), float(ys[local.best_rc[0, 0]])]
     result = {
-        "center_xy": [cx, cy], "center_rc": center_rc[0].tolist(), "leg": config.leg,
-        "best_rc": local.best_rc[0].tolist(), "best_q": float(local.best_q[0]), "found": bool(local.found[0]),
-        "best_xy": [float(xs[local.best_rc[0, 1]]), float(ys[local.best_rc[0, 0]])],
-        "verdict_counts": {name: int((local.verdict[0] == code).sum()) for name, code in EXCLUSION.items()},
+        "center_xy": [cx, cy], "center_rc": center_rc[0].tolist(), "leg": config.leg, "found": found,
+        "best_rc": local.best_rc[0].tolist() if found else None,
+        "best_q": float(local.best_q[0]) if found else None,
+        "best_xy": best_xy if found else None,
+        "verdict_counts": counts,
         "whole_map_verdict_counts": {name: int((whole.verdict == code).sum()) for name, code in EXCLUSION.items()},
     }
     runs.atomic_write_json(out / "local_map.json", result)
+    if found:
+        message = (f"foothold at local-map cell {result['best_rc']} (x, y = {best_xy[0]:.4f}, "
+                   f"{best_xy[1]:.4f} m), Q = {result['best_q']:.4g}")
+    else:
+        excluded = ", ".join(f"{n} {counts[n]}" for n in EXCLUSION if n != "ok" and counts[n])
+        message = f"no admissible foothold: every cell of the {LOCAL_MAP} x {LOCAL_MAP} local map is excluded ({excluded})"
+    runs.atomic_write_json(out / "summary.json", {"found": found, "exit_code": 0 if found else NO_FOOTHOLD_EXIT,
+                                                  "message": message})
     plots.local_map_assessment(heights, terrain.cell, local.q[0], local.verdict[0], local.best_rc[0],
                                out / "local_map_assessment.png")
     return local

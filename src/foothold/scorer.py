@@ -102,8 +102,12 @@ class ScorerConfig:
     bounds_tolerance: float = 0.0  # share of each feature's learned range allowed outside it
 
     def __post_init__(self):
-        if not (np.isfinite(self.k) and self.k >= 0):
-            raise ScorerFormatError(f"k must be finite and >= 0, got {self.k}")
+        from foothold.bounds import check_float
+
+        check_float(self.k, "k", error=ScorerFormatError, low=0.0, high=1e6)
+        # +inf (no weak-cell exclusion) is a setting; NaN would switch the exclusion off unseen
+        check_float(self.q_threshold, "q_threshold", error=ScorerFormatError, allow_inf=True)
+        check_float(self.bounds_tolerance, "bounds_tolerance", error=ScorerFormatError, low=0.0, high=1.0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

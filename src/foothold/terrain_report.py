@@ -25,6 +25,11 @@ class TerrainShowConfig:
     out: str
     f: tuple[float, float, float] = (1.0, 0.0, 0.0)  # foot movement vector, world frame
 
+    def __post_init__(self):
+        from foothold.features import check_f
+
+        check_f(self.f)  # the same bounds as `score`: a K3 map of a huge f would be all NaN
+
 
 def write_report(terrain, out_dir: str | os.PathLike, f=(1.0, 0.0, 0.0)) -> list[str]:
     """Writes ``features.npz`` (K1-K3 for movement vector f, world frame), ``terrain.png`` and
@@ -41,6 +46,7 @@ def write_report(terrain, out_dir: str | os.PathLike, f=(1.0, 0.0, 0.0)) -> list
     return [str(out / name) for name in ("terrain.png", "features.png", "features.npz")]
 
 
+@runs.locked_stage
 def terrain_show(config: TerrainShowConfig) -> list[str]:
     """Loads ``config.terrain``, records the run in ``config.out`` and writes its report there."""
     from foothold.terrain import load_terrain
