@@ -39,3 +39,30 @@ def key():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def _fake_run_trials(batch, config):
+    """Stands in for foothold.trials.run_trials where a test needs a sweep's bookkeeping, not
+    its physics: deterministic results of the right shapes and dtypes, computed from the
+    batch's footholds and direction in microseconds."""
+    from foothold import trials
+
+    xy = np.asarray(batch.footholds, np.float64)  # (B, 6, 2) world, m
+    n = xy.shape[0]
+    zeros = np.zeros((n, 6))
+    p_start = np.concatenate([xy, zeros[..., None]], axis=-1)
+    f = np.broadcast_to(np.concatenate([-0.04 * np.asarray(batch.direction), np.zeros((n, 1))], -1)[:, None],
+                        (n, 6, 3)).copy()
+    slippage = 0.05 + 0.1 * np.abs(np.sin(300.0 * xy.sum(axis=-1)))
+    k = np.stack([0.05 * np.sin(200.0 * xy[..., 0]), 0.05 * np.abs(np.cos(200.0 * xy[..., 1])),
+                  1.2 + 0.8 * np.abs(np.sin(100.0 * xy.sum(axis=-1))), zeros], axis=-1)
+    return trials.TrialResult(
+        p_start=p_start, p_end=p_start + 0.001, f=f, sliding=0.04 * slippage, sliding_path=0.04 * slippage,
+        slippage=slippage, target=p_start, rest_offset=zeros, cell_height=zeros, features=k,
+        terrain_features=k[..., :3], status=np.zeros((n, 6), np.int8), steps_simulated=n * 100)
+
+
+@pytest.fixture
+def fake_run_trials():
+    """The stand-in for trials.run_trials above (pass it as collect's ``run_batch``)."""
+    return _fake_run_trials

@@ -273,3 +273,180 @@ def test_deterministic_xla_request(monkeypatch):
     jnp.zeros(1).block_until_ready()  # a JAX backend exists now: too late for the flag
     assert not collect.request_deterministic_xla()
     assert os.environ["XLA_FLAGS"] == ""
+
+
+# --- concurrent writers, damaged manifests, interrupts (issue 14) -------------------------
+
+# One sweep process of the test below: TINY with MuJoCo C, each batch slowed by 1 s so that two
+# runs overlap; it waits for "go" on stdin, so both start together, and exits with the code the
+# CLI would give a run folder in use (75).
+_CONCURRENT = """
+import dataclasses, sys, time
+from foothold import collect, runs, trials
+TINY = collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
+                           trial=dataclasses.replace(trials.TrialConfig(), backend="c"))
+def slow(batch, config):
+    time.sleep(1.0)
+    return trials.run_trials(batch, config)
+max_shards = None if sys.argv[2] == "all" else int(sys.argv[2])
+print("ready", flush=True)
+sys.stdin.readline()
+try:
+    collect.collect_primitives(TINY, sys.argv[1], resume=True, max_shards=max_shards,
+                               progress=False, figures=False, run_batch=slow)
+except runs.RunLockedError as exc:
+    print(exc, file=sys.stderr)
+    sys.exit(exc.exit_code)
+"""
+
+
+def test_two_concurrent_resume_runs_end_with_a_correct_manifest(clean_tiny, tmp_path):
+    """The issue's race: `--resume` and `--resume --max-shards 1` on one folder at once. One
+    run holds the folder's lock, the other is refused naming it (75); the manifest lists
+    exactly the shards on disk, and a last resume ends byte-identical to a clean run."""
+    import subprocess
+    import sys
+
+    assert TINY == collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
+                                       trial=dataclasses.replace(trials.TrialConfig(), backend="c"))
+    out = tmp_path / "shared"
+    procs = [subprocess.Popen([sys.executable, "-c", _CONCURRENT, str(out), arg], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for arg in ("all", "1")]
+    for proc in procs:
+        assert proc.stdout.readline().strip() == "ready"
+    for proc in procs:
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+    results = [proc.communicate(timeout=300) for proc in procs]
+    codes = sorted(proc.returncode for proc in procs)
+    assert codes == [0, 75], results
+    refused = results[[p.returncode for p in procs].index(75)][1]
+    winner = procs[[p.returncode for p in procs].index(0)]
+    assert f"process {winner.pid} " in refused
+    manifest = dataset.read_manifest(out)
+    records = dataset.check_manifest(manifest)
+    assert sorted(r["name"] for r in records) == sorted(shard_bytes(out))
+    assert all(dataset.file_sha256(out / r["name"]) == r["sha256"] for r in records)
+    collect.collect_primitives(TINY, out, resume=True, progress=False, figures=False)
+    assert shard_bytes(out) == shard_bytes(clean_tiny)
+    assert dataset.read_manifest(out)["complete"]
+
+
+@pytest.mark.parametrize("damage", ["lost", "doubled", "renamed", "counts"])
+def test_resume_repairs_a_damaged_manifest(clean_tiny, tmp_path, damage):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(clean_tiny, out)
+    manifest = dataset.read_manifest(out)
+    if damage == "lost":  # the record the issue's race dropped
+        del manifest["shards"][1]
+    elif damage == "doubled":
+        manifest["shards"].append(dict(manifest["shards"][0]))
+    elif damage == "renamed":  # a name that would lead out of the folder
+        manifest["shards"][2]["name"] = "../" + manifest["shards"][2]["name"]
+    else:
+        manifest["counts"]["trials"] += 1
+    (out / dataset.MANIFEST_NAME).write_text(json.dumps(manifest))
+    with pytest.raises(dataset.DatasetError):
+        dataset.load_samples(out)
+    collect.collect_primitives(TINY, out, resume=True, progress=False, figures=False)
+    assert shard_bytes(out) == shard_bytes(clean_tiny)
+    assert dataset.load_samples(out)["slippage"].size == 9 * 6
+
+
+def test_refused_resume_leaves_every_file_byte_identical(clean_tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(clean_tiny, out)
+    manifest = dataset.read_manifest(out)
+    manifest["engine"] = "mujoco-c/old"
+    (out / dataset.MANIFEST_NAME).write_text(json.dumps(manifest))
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    for refused in (lambda: collect.collect_primitives(TINY, out, resume=True, progress=False),
+                    lambda: collect.collect_primitives(dataclasses.replace(TINY, seed=7), out, resume=True),
+                    lambda: collect.collect_primitives(TINY, out, progress=False)):
+        with pytest.raises(runs.RunError):
+            refused()
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_cli_refuses_a_folder_in_use_and_reports_a_ctrl_c(tmp_path, capsys, monkeypatch, fake_run_trials):
+    """Another process's lock: exit 75 naming it, nothing changed. Ctrl-C: one line, exit 130,
+    saying what was kept and how to resume; the resume then finishes the sweep."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "quick"
+    args = ["collect", "primitives", "--preset", "quick", "--out", str(out), "--backend", "c", "--no-progress"]
+    calls = []
+
+    def interrupted_on_the_second_batch(batch, config):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return fake_run_trials(batch, config)
+
+    monkeypatch.setattr(trials, "run_trials", interrupted_on_the_second_batch)
+    monkeypatch.setattr(collect, "write_figures", lambda out: [])
+    assert cli.main(args) == cli.EXIT_INTERRUPT
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "interrupted (Ctrl-C)" in err and "keeps 1 of 2 shards" in err
+    assert err.strip().endswith("--no-progress --resume")
+    assert len(shard_bytes(out)) == 1
+
+    holder = subprocess.Popen([sys.executable, "-c", "import sys; from foothold import runs; "
+                               "runs.lock_run_folder(sys.argv[1]); print('locked', flush=True); sys.stdin.read()",
+                               str(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        before = {p.name: p.read_bytes() for p in out.iterdir() if p.name != runs.LOCK_NAME}
+        assert cli.main([*args, "--resume"]) == 75
+        err = capsys.readouterr().err
+        assert f"in use by process {holder.pid} " in err and len(err.strip().splitlines()) == 1
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != runs.LOCK_NAME} == before
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    monkeypatch.setattr(trials, "run_trials", fake_run_trials)
+    assert cli.main([*args, "--resume"]) == 0
+    assert dataset.read_manifest(out)["complete"] and len(shard_bytes(out)) == 2
+
+
+def test_sigint_during_a_real_sweep_ends_in_one_line(tmp_path):
+    """A real Ctrl-C (SIGINT to the `foothold` process) once the first shard is recorded."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "quick"
+    # Python's own Ctrl-C handler even where this test runs with SIGINT ignored (a background job)
+    foothold = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                "from foothold.cli import main; sys.exit(main(sys.argv[1:]))")
+    args = [sys.executable, "-c", foothold, "collect", "primitives", "--preset", "quick",
+            "--out", str(out), "--backend", "c", "--no-progress"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        manifest = out / dataset.MANIFEST_NAME
+        try:
+            if json.loads(manifest.read_text())["shards"]:
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the sweep finished before the signal arrived")
+    assert proc.returncode == cli.EXIT_INTERRUPT, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("foothold: interrupted (Ctrl-C)") and "--resume" in last
+    # what was kept is consistent (the resume itself is tested in-process above)
+    assert dataset.check_manifest(dataset.read_manifest(out))
+    assert (out / runs.LOCK_NAME).read_text() == ""  # released on the way out

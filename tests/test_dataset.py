@@ -144,3 +144,109 @@ def test_status_codes_have_one_owner():
     assert trials.STATUS is status.STATUS
     doc = dataset.TRIAL_FIELDS["status"].doc
     assert all(f"{code} {name}" in doc for name, code in status.STATUS.items())
+
+
+# --- the manifest checked on load (issue 14) ---------------------------------------------
+
+def _manifest(tmp_path):
+    return json.loads((tmp_path / dataset.MANIFEST_NAME).read_text())
+
+
+def _rewrite(tmp_path, manifest):
+    (tmp_path / dataset.MANIFEST_NAME).write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("complete_but_short", "says complete but lists 1 of 2 shards"),
+    ("listed_twice", "more than once"),
+    ("counts", "do not add up"),
+    ("n_shards", "n_shards must be a positive integer"),
+    ("path", "expected 'shard_00001.npz'"),
+    ("index", "not in 0..1"),
+    ("status_sum", "status counts do not add up"),
+    ("no_sha", "no sha256"),
+    ("complete_type", "complete must be true or false"),
+    ("record_keys", "exactly the keys"),
+    ("n_trials", "trials planned"),
+])
+def test_a_manifest_that_does_not_add_up_is_refused(tmp_path, rng, damage, message):
+    write_dataset(tmp_path, [synthetic_shard(rng, 3), synthetic_shard(rng, 3, first_trial=3)])
+    manifest = _manifest(tmp_path)
+    shards = manifest["shards"]
+    if damage == "complete_but_short":
+        del shards[1]
+        manifest["counts"] = dataset.summarise_counts(shards)
+    elif damage == "listed_twice":
+        shards[1] = dict(shards[0])
+        manifest["counts"] = dataset.summarise_counts(shards)
+    elif damage == "counts":
+        manifest["counts"]["samples"] += 6
+    elif damage == "n_shards":
+        manifest["n_shards"] = "2"
+    elif damage == "path":
+        shards[1]["name"] = "../" + shards[1]["name"]
+    elif damage == "index":
+        shards[1]["index"] = 7
+    elif damage == "status_sum":
+        code = next(iter(shards[0]["status_counts"]))
+        shards[0]["status_counts"][code] += 1
+    elif damage == "no_sha":
+        shards[0]["sha256"] = None
+    elif damage == "complete_type":
+        manifest["complete"] = "yes"
+    elif damage == "record_keys":
+        shards[0]["extra"] = 1
+    else:
+        manifest["n_trials"] = 7
+    _rewrite(tmp_path, manifest)
+    with pytest.raises(dataset.DatasetError, match=message):
+        dataset.load_samples(tmp_path)
+
+
+def test_shard_content_must_agree_with_its_record(tmp_path, rng):
+    """A record whose counts were edited consistently (sums still add up) but no longer
+    describe the shard's content; and a trial that two shards both claim."""
+    write_dataset(tmp_path, [synthetic_shard(rng, 3)])
+    manifest = _manifest(tmp_path)
+    counts = manifest["shards"][0]["status_counts"]
+    codes = sorted(counts)
+    counts[codes[0]] -= 1
+    counts["9"] = counts.get("9", 0) + 1
+    manifest["counts"] = dataset.summarise_counts(manifest["shards"])
+    _rewrite(tmp_path, manifest)
+    with pytest.raises(dataset.DatasetError, match="do not match its content"):
+        dataset.load_samples(tmp_path)
+    write_dataset(tmp_path, [synthetic_shard(rng, 3), synthetic_shard(rng, 3, first_trial=2)])
+    with pytest.raises(dataset.DatasetError, match="more than one shard"):
+        dataset.load_samples(tmp_path)
+
+
+def test_fit_refuses_a_manifest_that_lost_a_record(tmp_path, rng, capsys):
+    from foothold import cli
+
+    data = tmp_path / "data"
+    data.mkdir()
+    write_dataset(data, [synthetic_shard(rng, 3), synthetic_shard(rng, 3, first_trial=3)])
+    manifest = _manifest(data)
+    del manifest["shards"][1]
+    manifest["counts"] = dataset.summarise_counts(manifest["shards"])
+    _rewrite(data, manifest)
+    assert cli.main(["fit", "--data", str(data), "--out", str(tmp_path / "fit")]) == 2
+    assert "says complete but lists 1 of 2 shards" in capsys.readouterr().err
+    assert not (tmp_path / "fit").exists()
+
+
+def test_the_manifest_changes_only_under_the_folder_lock(tmp_path, rng):
+    from foothold import runs
+
+    write_dataset(tmp_path, [synthetic_shard(rng, 3)])
+    before = (tmp_path / dataset.MANIFEST_NAME).read_bytes()
+    with pytest.raises(runs.RunError, match="lock"):
+        dataset.update_manifest(tmp_path, lambda m: {**m, "complete": False})
+    assert (tmp_path / dataset.MANIFEST_NAME).read_bytes() == before
+    lock = runs.RunLock.acquire(tmp_path)
+    try:
+        dataset.update_manifest(tmp_path, lambda m: {**m, "note": "changed"})
+    finally:
+        lock.release()
+    assert _manifest(tmp_path)["note"] == "changed"

@@ -108,3 +108,106 @@ def test_primitive_sweep_ranks_peaks_and_edges_worse_than_holes_and_flat(paper_s
     fit.fit_run(config, tmp_path / "fit", progress=False)
     report = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert report["primitive_ranking"]["holds"], report["primitive_ranking"]
+
+
+# --- sizes bounded against the data; no foothold reported as none (issue 14) -------------
+
+@pytest.mark.parametrize("flags, message", [
+    # 3 x 3 cells of (K1, K2): at most 9 pf points
+    (["--features", "k1,k2", "--bins", "3", "--genes", "200"],
+     "--genes: n_genes m = 200 needs at least 202 training pf points"),
+    (["--features", "k1,k2", "--bins", "3", "--genes", "4,40"], "m = 40 needs at least 42 training pf points"),
+    (["--genes", "200"], "--genes: n_genes too large"),  # enough pf points, too much memory
+    (["--bins", "100000"], "--bins: bins must be in [1, 1024]"),
+    (["--bins", "1000", "--genes", "2"], "--bins: bins too large"),
+    (["--refine-steps", "-5"], "--refine-steps: refine_steps must be in [0, "),
+    (["--seed", "-1"], "--seed: seed must be in [0, "),
+    (["--population", "7"], "--population: population must be even"),
+    (["--threshold-quantile", "nan"], "--threshold-quantile: threshold_quantile must be finite"),
+])
+def test_fit_sizes_are_refused_before_the_run_folder(tmp_path, rng, monkeypatch, capsys, flags, message):
+    from foothold import bounds, dataset
+
+    samples = _synthetic_samples(rng)
+    monkeypatch.setattr(dataset, "load_samples", lambda run_dir: samples)
+    monkeypatch.setattr(bounds, "memory_budget", lambda: 8 * 2**30)  # the same on every machine
+    out = tmp_path / "fit"
+    assert cli.main(["fit", "--data", "synthetic", "--out", str(out), "--no-progress", *flags]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_fit_memory_estimate_grows_with_genes_and_bins():
+    from foothold import evolve
+
+    small = sum(evolve.fit_memory_bytes(3, 12, 256, 12))
+    assert small < 2**30  # the paper preset fits in well under a GiB
+    assert sum(evolve.fit_memory_bytes(3, 12, 256, 200)) > 10 * 2**30  # the issue's 24 GB run
+    assert evolve.fit_memory_bytes(3, 100000, 256, 4)[0] > 2**50  # the issue's 7 PiB
+
+
+def _score_files(tmp_path, **scorer_fields):
+    """A terrain and a scorer.json (K1..K3 surface of test_scorer's kind) with fields changed."""
+    from foothold.basis import SIN
+    from foothold.terrain import Terrain, save_terrain
+
+    genes = Genes(np.array([[POWER, POWER, POWER], [POWER, SIN, POWER]]), np.zeros((2, 3)),
+                  np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
+    bounds = FeatureBounds(np.array([-0.2, 0.0, 0.0]), np.array([0.2, 0.4, np.pi]))
+    obj = Scorer(DecisionSurface(genes, np.array([0.1, 2.0, 0.5]), bounds)).to_dict()
+    for name, value in scorer_fields.items():
+        if name == "coef":
+            obj["surface"]["coef"] = value
+        else:
+            obj[name] = value
+    (tmp_path / "scorer.json").write_text(json.dumps(obj))
+    z = (np.random.default_rng(1).normal(size=(40, 40)) * 0.002).astype(np.float32)
+    save_terrain(tmp_path / "t.npy", Terrain(z, 0.005, (0.0, 0.0)))
+    return ["score", "--terrain", str(tmp_path / "t.npy"), "--scorer", str(tmp_path / "scorer.json"),
+            "--out", str(tmp_path / "score")]
+
+
+# every cell weak; P = 1.5e308 (1 + K1n - sin K2n) overflows to inf on this terrain (unknown)
+@pytest.mark.parametrize("fields", [{"q_threshold": -1e9}, {"coef": [1.5e308, 1.5e308, -1.5e308]}])
+def test_score_with_no_admissible_cell_says_so(tmp_path, capsys, fields):
+    from foothold import score
+
+    assert cli.main(_score_files(tmp_path, **fields)) == score.NO_FOOTHOLD_EXIT == 3
+    out = capsys.readouterr().out
+    assert "no admissible foothold" in out and "foothold at" not in out
+    summary = json.loads((tmp_path / "score" / "summary.json").read_text())
+    assert summary == {"found": False, "exit_code": 3, "message": summary["message"]}
+    local = json.loads((tmp_path / "score" / "local_map.json").read_text())
+    assert not local["found"] and local["best_rc"] is None and local["best_q"] is None
+    assert local["verdict_counts"]["ok"] == 0
+
+
+def test_score_reports_a_found_foothold(tmp_path, capsys):
+    assert cli.main(_score_files(tmp_path)) == 0
+    assert "foothold at local-map cell" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "score" / "summary.json").read_text())
+    assert summary["found"] and summary["exit_code"] == 0
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"q_threshold": float("nan")}, "q_threshold must be a number or +inf"),
+    ({"bounds_tolerance": float("nan")}, "bounds_tolerance must be finite"),
+    ({"bounds_tolerance": -0.5}, "bounds_tolerance must be in [0.0, 1.0]"),
+    ({"k": -1.0}, "k must be in [0.0, "),
+])
+def test_score_refuses_scorer_fields_out_of_bounds(tmp_path, capsys, fields, message):
+    assert cli.main(_score_files(tmp_path, **fields)) == 2
+    err = capsys.readouterr().err
+    assert message in err and "scorer.json" in err
+    assert not (tmp_path / "score").exists()
+
+
+@pytest.mark.parametrize("flags, flag", [(["--center", "0.1"], "--center"), (["--center", "nan,0"], "--center"),
+                                         (["--f", "1e300,0,0"], "--f"), (["--f", "0.1,0"], "--f"),
+                                         (["--leg", "XX"], "--leg")])
+def test_score_flags_are_bounded_and_named(tmp_path, capsys, flags, flag):
+    assert cli.main(_score_files(tmp_path) + flags) == 2
+    err = capsys.readouterr().err
+    assert f"{flag}: " in err and "unpack" not in err
+    assert not (tmp_path / "score").exists()

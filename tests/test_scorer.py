@@ -161,3 +161,12 @@ def test_local_maps_match_full_feature_maps(rng):
     np.testing.assert_allclose(K[1, N // 2, N // 2], full1[0, 49], atol=1e-7)
     with pytest.raises(ScorerFormatError):
         scorer.local_maps(z, 0.005, np.array([[40, 0]]), f[:1])
+
+
+@pytest.mark.parametrize("bad", [{"q_threshold": float("nan")}, {"q_threshold": -np.inf},
+                                 {"bounds_tolerance": float("nan")}, {"bounds_tolerance": -0.1},
+                                 {"bounds_tolerance": 2.0}, {"k": np.inf}, {"k": "8"}])
+def test_scorer_config_fields_are_bounded(bad):
+    with pytest.raises(ScorerFormatError, match=next(iter(bad))):
+        ScorerConfig(**bad)
+    assert ScorerConfig(q_threshold=np.inf).q_threshold == np.inf  # no weak-cell exclusion: allowed

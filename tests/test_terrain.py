@@ -289,3 +289,87 @@ def test_terrain_show_and_gallery_write_pictures(tmp_path):
     assert maps["k1"].shape == (21, 21) and float(maps["k1"][10, 10]) > 0  # top of the hill
     assert cli.main(["terrain", "gallery", "--out", str(tmp_path / "gallery.png")]) == 0
     assert (tmp_path / "gallery.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# --- sidecar checksum, dtype, plausible ranges (issue 14) --------------------------------
+
+
+def _pair_bytes(tmp_path, name="t"):
+    return {p: (tmp_path / f"{name}{p}").read_bytes() for p in (".npy", ".json")}
+
+
+@pytest.mark.parametrize("edit, value", [("cell", 5.0), ("cell", 0.0051), ("origin", [0.0, 0.1]),
+                                         ("dtype", "float64"), ("params", {"generator": "other"})])
+def test_the_checksum_covers_the_sidecar(tmp_path, edit, value):
+    save_terrain(tmp_path / "t.npy", Terrain(z=np.zeros((5, 5))))
+    meta = json.loads((tmp_path / "t.json").read_text())
+    meta[edit] = value
+    (tmp_path / "t.json").write_text(json.dumps(meta))
+    before = _pair_bytes(tmp_path)
+    with pytest.raises(TerrainError, match="checksum|dtype"):
+        load_terrain(tmp_path / "t.npy")
+    assert _pair_bytes(tmp_path) == before  # a refused load changes nothing
+
+
+def test_heights_of_another_dtype_are_refused(tmp_path):
+    z = primitive("peak", 0.03, 0)
+    save_terrain(tmp_path / "t.npy", Terrain(z=z))
+    np.save(tmp_path / "t.npy", np.round(z * 1000).astype(np.int64))  # millimetres, int64
+    with pytest.raises(TerrainError, match="int64 heights but its sidecar says float32"):
+        load_terrain(tmp_path / "t.npy")
+
+
+def test_implausible_terrains_are_refused(tmp_path):
+    from foothold import terrain
+
+    z = np.zeros((5, 5), np.float32)
+    z[2, 3] = 1e6
+    with pytest.raises(TerrainError, match="within \\+-1.0 m"):
+        Terrain(z=z)
+    # a pair whose checksum was forged to match is still refused, by the range
+    meta = {"format": terrain.TERRAIN_FORMAT, "units": "m", "dtype": "float32", "cell": 0.005,
+            "origin": [0.0, 0.0], "shape": [5, 5], "params": {}}
+    meta["sha256"] = terrain._digest(meta, z)
+    np.save(tmp_path / "t.npy", z)
+    (tmp_path / "t.json").write_text(json.dumps(meta))
+    with pytest.raises(TerrainError, match="t.npy: z holds a height of 1e\\+06 m"):
+        load_terrain(tmp_path / "t.npy")
+    for bad in ({"cell": 5.0}, {"cell": 1e-6}, {"origin": (1e9, 0.0)}, {"origin": (0.0,)}):
+        with pytest.raises(TerrainError):
+            Terrain(z=np.zeros((5, 5)), **bad)
+    with pytest.raises(TerrainError, match="cells, more than"):
+        terrain.check_grid_size(4096, 4096)
+    with pytest.raises(TerrainError, match="size"):
+        rough_terrain(size=(1000.0, 1000.0))  # refused before 298 GiB are asked for
+    with pytest.raises(TerrainError, match="smaller than 3 x 3"):
+        rough_terrain(size=(0.0, 1.0))
+
+
+def test_an_old_sidecar_is_refused_with_a_way_out(tmp_path):
+    save_terrain(tmp_path / "t.npy", Terrain(z=np.zeros((5, 5))))
+    meta = json.loads((tmp_path / "t.json").read_text())
+    meta["format"] = "foothold-terrain/1"
+    (tmp_path / "t.json").write_text(json.dumps(meta))
+    with pytest.raises(TerrainError, match="foothold-terrain/1 .*terrain make"):
+        load_terrain(tmp_path / "t.npy")
+
+
+def test_terrain_cli_bounds_name_their_flags(tmp_path, capsys):
+    for args, flag in ([["--size", "1000", "1000"], "--size"], [["--cell", "5"], "--cell"],
+                       [["--seed", "-1"], "--seed"], [["--size", "nan", "1"], "--size"],
+                       [["--kind", "primitive", "--height", "0.5"], "--height"]):
+        assert cli.main(["terrain", "make", "--out", str(tmp_path / "t.npy"), *args]) == 2
+        err = capsys.readouterr().err
+        assert f"{flag}: " in err and len(err.strip().splitlines()) == 1
+    save_terrain(tmp_path / "hill.npy", make_terrain(TerrainMakeConfig(kind="primitive", primitive="hill")))
+    for f in (["1e300", "0", "0"], ["nan", "0", "0"], ["1e-300", "0", "0"]):
+        assert cli.main(["terrain", "show", "--terrain", str(tmp_path / "hill.npy"),
+                         "--out", str(tmp_path / "show"), "--f", *f]) == 2
+        assert "--f: " in capsys.readouterr().err
+    assert not (tmp_path / "show").exists()
+    (tmp_path / "gallery").mkdir()
+    assert cli.main(["terrain", "gallery", "--out", str(tmp_path / "gallery")]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert cli.main(["terrain", "make", "--out", str(tmp_path / "hill.npy" / "x.npy")]) == 2  # under a file
+    assert "lies under" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gallery", "hill.json", "hill.npy"]

@@ -124,7 +124,8 @@ def check_fit_size(pf: PfPoints, config: EvolveConfig) -> None:
         raise field_error(EvolveError, "n_genes", (
             f"m = {m} needs at least {m + 2} training pf points (m + 1 coefficients and one left "
             f"over); the data give {n_train} ({k} pf points, {n_held} held out, bins {config.bins}, "
-            f"min_count {config.min_count}): choose m <= {max(n_train - 2, 0)} or more, coarser data"))
+            f"min_count {config.min_count}): choose m <= {max(n_train - 2, 0)}, or give the fit more pf "
+            f"points (more samples, fewer bins, a smaller min_count)"))
     levels = max(len(e) - 1 for e in pf.edges)
     grid, genes = fit_memory_bytes(d, levels, config.population, m)
     check_memory(grid + genes, "bins" if grid > genes else "n_genes",

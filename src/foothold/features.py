@@ -185,10 +185,11 @@ def check_f(f, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
                                              f"3-vectors), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise field_error(FeatureError, "f", "holds NaN/Inf")
-    norm = np.linalg.norm(arr, axis=-1)
+    low, high = F_NORM_RANGE
+    scale = np.abs(arr).max(axis=-1)  # |f| = scale * |f / scale|: no overflow, no underflow
+    norm = scale * np.linalg.norm(arr / np.where(scale > 0, scale, 1.0)[..., None], axis=-1)
     if np.any(norm == 0):
         raise field_error(FeatureError, "f", "= 0 has no direction: K3 is undefined")
-    low, high = F_NORM_RANGE
     if np.any((norm < low) | (norm > high)):
         bad = float(norm[(norm < low) | (norm > high)].flat[0])
         raise field_error(FeatureError, "f", f"has length {bad:.3g} m; a foot movement must be "

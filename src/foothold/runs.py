@@ -103,6 +103,8 @@ def check_out_file(path: str | os.PathLike, suffixes: tuple[str, ...]) -> Path:
         raise RunError(f"{path} is a folder; --out must name a {'/'.join(suffixes)} file")
     if path.suffix.lower() not in suffixes:
         raise RunError(f"{path}: --out must end in {' or '.join(suffixes)}")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise RunError(f"{path} lies under {path.parent}, which is a file; no file can be made there")
     check_out_folder(path.parent)
     return path
 

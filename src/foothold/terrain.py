@@ -376,6 +376,16 @@ def load_terrain(path: str | Path) -> Terrain:
         raise TerrainError(f"terrain heights {npy} not found")
     if not sidecar.is_file():
         raise TerrainError(f"terrain sidecar {sidecar} not found (cell size and origin live there)")
+    try:
+        return _load_pair(npy, sidecar)
+    except TerrainError as exc:
+        if getattr(exc, "field", None) is None:
+            raise
+        # a field of the file, not a flag: name the file instead
+        raise TerrainError(f"{npy}: {exc}") from None
+
+
+def _load_pair(npy: Path, sidecar: Path) -> Terrain:
     meta = _read_sidecar(sidecar)
     try:
         z = np.load(npy, allow_pickle=False, mmap_mode="r")  # header first: dtype and shape
