@@ -333,7 +333,7 @@ def test_two_concurrent_resume_runs_end_with_a_correct_manifest(clean_tiny, tmp_
     assert dataset.read_manifest(out)["complete"]
 
 
-@pytest.mark.parametrize("damage", ["lost", "doubled", "renamed", "counts"])
+@pytest.mark.parametrize("damage", ["lost", "doubled", "renamed", "counts", "record_counts", "moved"])
 def test_resume_repairs_a_damaged_manifest(clean_tiny, tmp_path, damage):
     import shutil
 
@@ -346,6 +346,11 @@ def test_resume_repairs_a_damaged_manifest(clean_tiny, tmp_path, damage):
         manifest["shards"].append(dict(manifest["shards"][0]))
     elif damage == "renamed":  # a name that would lead out of the folder
         manifest["shards"][2]["name"] = "../" + manifest["shards"][2]["name"]
+    elif damage == "record_counts":  # the checksum still matches, the record's counts do not
+        manifest["shards"][0]["n_nonfinite"] = 1
+    elif damage == "moved":  # shard 0's file and record put in the place of shard 1
+        (out / dataset.shard_name(1)).write_bytes((out / dataset.shard_name(0)).read_bytes())
+        manifest["shards"][1] = {**manifest["shards"][0], "index": 1, "name": dataset.shard_name(1)}
     else:
         manifest["counts"]["trials"] += 1
     (out / dataset.MANIFEST_NAME).write_text(json.dumps(manifest))

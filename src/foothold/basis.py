@@ -429,7 +429,7 @@ class DecisionSurface:
             genes = Genes(kind, np.asarray(obj["a"], float), np.asarray(obj["b"], float))
             bounds = FeatureBounds(np.asarray(obj["bounds_low"], float), np.asarray(obj["bounds_high"], float))
             return cls(genes, np.asarray(obj["coef"], float), bounds, dict(obj.get("metadata", {})))
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:  # Overflow: float(10**400)
             if isinstance(exc, BasisError):
                 raise
             raise BasisError(f"malformed decision surface: {type(exc).__name__}: {exc}") from exc

@@ -49,7 +49,11 @@ def check_float(value: Any, field: str, *, error: type[Exception], low: float | 
     ``(low, high]`` with ``low_open``). NaN is always refused."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise field_error(error, field, f"must be a number, got {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond float64
+        raise field_error(error, field, f"must be a number within float range, got an integer of "
+                                        f"{len(str(value))} digits") from None
     if math.isnan(value) or (math.isinf(value) and not (allow_inf and value > 0)):
         raise field_error(error, field, f"must be {'a number or +inf' if allow_inf else 'finite'}, got {value}")
     below = low is not None and (value <= low if low_open else value < low)

@@ -21,6 +21,7 @@ the same bytes as an uninterrupted one; a folder holding another config is refus
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -261,18 +262,27 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _kept_records(out: Path, manifest: dict[str, Any], n_shards: int) -> list[dict[str, Any]]:
-    """Shard records of an earlier run worth keeping: well formed (dataset.record_problem), the
-    first record of each index, and a file that still matches its checksum. Anything else is
-    recomputed, so a manifest that lost or doubled a record is repaired by a resume."""
+def _kept_records(out: Path, manifest: dict[str, Any], config: SweepConfig) -> list[dict[str, Any]]:
+    """Shard records of an earlier run worth keeping: a well-formed record (dataset.record_problem),
+    the first of its index, whose file still matches its checksum and holds exactly the trials
+    the plan gives that shard. The kept record is recomputed from the file, so counts edited in
+    the manifest are repaired, as are lost or doubled records: anything else is recomputed."""
     kept: dict[int, dict[str, Any]] = {}
     records = manifest.get("shards", [])
     for rec in records if isinstance(records, list) else []:
-        if dataset.record_problem(rec, n_shards) or rec["index"] in kept:
+        if dataset.record_problem(rec, config.n_shards) or rec["index"] in kept:
             continue
         path = out / rec["name"]
-        if path.is_file() and dataset.file_sha256(path) == rec["sha256"]:
-            kept[rec["index"]] = rec
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != rec["sha256"]:
+            continue
+        try:
+            checked = dataset.decode_shard(data, config.shard_trials, where=path)
+        except dataset.DatasetError:
+            continue
+        rows, valid = shard_rows(config.n_trials, config.shard_trials, rec["index"])
+        if np.array_equal(checked["trial"], np.where(valid, rows, -1)):
+            kept[rec["index"]] = dataset.shard_record(rec["index"], data, checked)._asdict()
     return [kept[i] for i in sorted(kept)]
 
 
@@ -349,7 +359,7 @@ def collect_primitives(
     manifest["xla_gpu_deterministic_ops"] = deterministic_xla
     if resume and (out / dataset.MANIFEST_NAME).exists():
         old = dataset.read_manifest(out)
-        manifest["shards"] = _kept_records(out, old, config.n_shards)
+        manifest["shards"] = _kept_records(out, old, config)
         kept = {r["name"] for r in manifest["shards"]}
         old_timing = old.get("timing") if isinstance(old.get("timing"), dict) else {}
         manifest["timing"] = {k: v for k, v in old_timing.items() if k in kept}

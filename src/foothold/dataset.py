@@ -202,6 +202,16 @@ def file_sha256(path: str | os.PathLike) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def decode_shard(data: bytes, n_trials: int, *, where: Any = "shard") -> dict[str, np.ndarray]:
+    """The checked arrays of a shard's bytes (:func:`validate_shard_arrays`), or DatasetError."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise DatasetError(f"shard {where} is not a readable .npz ({exc})") from exc
+    return validate_shard_arrays(arrays, n_trials)
+
+
 def read_shard(run_dir: str | os.PathLike, record: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """Reads one shard after checking its sha256 against the manifest record, then checks that
     its content agrees with the record (rows, real trials, status counts, non-finite samples)."""
@@ -212,12 +222,7 @@ def read_shard(run_dir: str | os.PathLike, record: Mapping[str, Any]) -> dict[st
     digest = hashlib.sha256(data).hexdigest()
     if digest != record["sha256"]:
         raise DatasetError(f"shard {path} is corrupt: sha256 {digest} != manifest {record['sha256']}")
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            arrays = {name: npz[name] for name in npz.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise DatasetError(f"shard {path} is not a readable .npz ({exc})") from exc
-    checked = validate_shard_arrays(arrays, int(record["n_trials"]))
+    checked = decode_shard(data, int(record["n_trials"]), where=path)
     actual = shard_record(int(record["index"]), data, checked)._asdict()
     differ = [k for k in ("n_valid", "status_counts", "n_nonfinite") if actual[k] != record[k]]
     if differ:

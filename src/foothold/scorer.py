@@ -200,7 +200,7 @@ class Scorer:
             )
             surface = DecisionSurface.from_dict(obj["surface"])
             return cls(surface, config, tuple(str(f) for f in obj["features"]))
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:  # Overflow: float(10**400)
             if isinstance(exc, ScorerFormatError):
                 raise
             raise ScorerFormatError(f"malformed scorer: {type(exc).__name__}: {exc}") from exc

@@ -75,10 +75,10 @@ def validate_heights(z: np.ndarray, *, name: str = "terrain", min_size: int = 3)
 def validate_cell(cell: float) -> float:
     try:
         cell = float(cell)
-    except (TypeError, ValueError) as exc:
-        raise TerrainError(f"cell size must be a number, got {cell!r}") from exc
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise field_error(TerrainError, "cell", f"size must be a number, got {cell!r}") from exc
     if not np.isfinite(cell) or cell <= 0:
-        raise TerrainError(f"cell size must be positive and finite (metres), got {cell}")
+        raise field_error(TerrainError, "cell", f"size must be positive and finite (metres), got {cell}")
     return cell
 
 
@@ -272,7 +272,7 @@ def primitive(kind: str, height: float, rotation_deg: float, cell: float = DEFAU
     n = int(round(float(size) / cell))
     n += 1 - n % 2  # odd, so that a cell sits on the centre
     if n < 3:
-        raise TerrainError(f"primitive patch of {size} m holds fewer than 3 cells of {cell} m")
+        raise field_error(TerrainError, "cell", f"{cell} m leaves fewer than 3 cells in a primitive patch of {size} m")
     coords = (np.arange(n) - n // 2) * cell  # m, exact negatives about the centre
     x, y = np.meshgrid(coords, coords)  # x[row, col] = col coordinate (+x), y = row coordinate
     cos_a, sin_a = _COS_SIN_45[rotation]
