@@ -292,7 +292,7 @@ max_shards = None if sys.argv[2] == "all" else int(sys.argv[2])
 print("ready", flush=True)
 sys.stdin.readline()
 try:
-    collect.collect_primitives(TINY, sys.argv[1], resume=True, max_shards=max_shards,
+    collect.collect_primitives(TINY, sys.argv[1], resume=sys.argv[3] == "resume", max_shards=max_shards,
                                progress=False, figures=False, run_batch=slow)
 except runs.RunLockedError as exc:
     print(exc, file=sys.stderr)
@@ -300,17 +300,19 @@ except runs.RunLockedError as exc:
 """
 
 
-def test_two_concurrent_resume_runs_end_with_a_correct_manifest(clean_tiny, tmp_path):
-    """The issue's race: `--resume` and `--resume --max-shards 1` on one folder at once. One
-    run holds the folder's lock, the other is refused naming it (75); the manifest lists
-    exactly the shards on disk, and a last resume ends byte-identical to a clean run."""
+@pytest.mark.parametrize("mode", ["resume", "start"])
+def test_two_concurrent_runs_end_with_a_correct_manifest(clean_tiny, tmp_path, mode):
+    """The issue's races: `--resume` and `--resume --max-shards 1` on one folder at once, and
+    two starts on one new folder. One run holds the folder's lock, the other is refused naming
+    it (75); the manifest lists exactly the shards on disk, and a last resume ends
+    byte-identical to a clean run."""
     import subprocess
     import sys
 
     assert TINY == collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
                                        trial=dataclasses.replace(trials.TrialConfig(), backend="c"))
     out = tmp_path / "shared"
-    procs = [subprocess.Popen([sys.executable, "-c", _CONCURRENT, str(out), arg], stdin=subprocess.PIPE,
+    procs = [subprocess.Popen([sys.executable, "-c", _CONCURRENT, str(out), arg, mode], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for arg in ("all", "1")]
     for proc in procs:

@@ -373,3 +373,15 @@ def test_terrain_cli_bounds_name_their_flags(tmp_path, capsys):
     assert cli.main(["terrain", "make", "--out", str(tmp_path / "hill.npy" / "x.npy")]) == 2  # under a file
     assert "lies under" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gallery", "hill.json", "hill.npy"]
+
+
+@pytest.mark.parametrize("offset", [0, 6, 8, 9, 20, 60, 127, 200])
+def test_a_damaged_npy_header_is_a_terrain_error(tmp_path, offset):
+    """A flipped byte in the .npy (magic, header length, header text, data) is refused by name:
+    numpy's header parser can raise tokenize.TokenError or SyntaxError for a damaged header."""
+    save_terrain(tmp_path / "t.npy", Terrain(z=np.zeros((6, 9))))
+    data = bytearray((tmp_path / "t.npy").read_bytes())
+    data[offset] ^= 0x5A
+    (tmp_path / "t.npy").write_bytes(bytes(data))
+    with pytest.raises(TerrainError):
+        load_terrain(tmp_path / "t.npy")

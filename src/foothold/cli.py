@@ -8,8 +8,8 @@ Every failure ends in :func:`main`, in one place, as one line on stderr and an e
 
 ====  ===================================================================================
 0     done
-2     a named input error (a bad flag, file, config field; argparse's usage errors too);
-      an error about a config field names the flag that set it
+2     a named input error (a bad flag, file, config field); an error about a config field
+      names the flag that set it (argparse's own usage errors, before main, also exit 2)
 3     ``score`` / ``run``: answered, and the local map has no admissible foothold
 71    out of memory (MemoryError)
 74    an operating-system error: disk full, permission denied, a path that is not a folder

@@ -207,8 +207,8 @@ def decode_shard(data: bytes, n_trials: int, *, where: Any = "shard") -> dict[st
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             arrays = {name: npz[name] for name in npz.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise DatasetError(f"shard {where} is not a readable .npz ({exc})") from exc
+    except Exception as exc:  # a damaged member header can make numpy's parser raise anything
+        raise DatasetError(f"shard {where} is not a readable .npz ({type(exc).__name__}: {exc})") from exc
     return validate_shard_arrays(arrays, n_trials)
 
 

@@ -17,9 +17,9 @@ stale lock, taken over atomically by the flock itself and noted in ``meta.json``
 
 from __future__ import annotations
 
-import dataclasses
 import atexit
 import contextvars
+import dataclasses
 import datetime as _dt
 import errno
 import fcntl

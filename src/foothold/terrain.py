@@ -389,8 +389,8 @@ def _load_pair(npy: Path, sidecar: Path) -> Terrain:
     meta = _read_sidecar(sidecar)
     try:
         z = np.load(npy, allow_pickle=False, mmap_mode="r")  # header first: dtype and shape
-    except (OSError, ValueError, EOFError) as exc:
-        raise TerrainError(f"cannot read terrain {npy}: {exc}") from exc
+    except Exception as exc:  # a damaged header can make numpy's parser raise anything (TokenError...)
+        raise TerrainError(f"cannot read terrain {npy}: {type(exc).__name__}: {exc}") from exc
     if not isinstance(z, np.ndarray):
         raise TerrainError(f"{npy} holds no single height array")
     if z.dtype != np.dtype(_HEIGHT_DTYPE):
