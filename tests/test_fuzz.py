@@ -359,15 +359,20 @@ def _same_samples(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
 
 
-def check_manifest_load(mutations):
-    clean_folder = _clean_sweep()
-    clean = dataset.load_samples(clean_folder)
+@contextlib.contextmanager
+def damaged_sweep(mutations):
+    """A copy of the clean sweep with ``mutations`` applied: (folder, its files' bytes)."""
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "sweep"
-        shutil.copytree(clean_folder, folder)
+        shutil.copytree(_clean_sweep(), folder)
         for mutation in mutations:
             _mutate_sweep(folder, mutation)
-        before = snapshot(folder)
+        yield folder, snapshot(folder)
+
+
+def check_manifest_load(mutations):
+    clean = dataset.load_samples(_clean_sweep())
+    with damaged_sweep(mutations) as (folder, before):
         try:
             with time_limit():
                 samples = dataset.load_samples(folder)
@@ -388,12 +393,7 @@ def check_resume(mutations):
     from conftest import _fake_run_trials
 
     clean_folder = _clean_sweep()
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp) / "sweep"
-        shutil.copytree(clean_folder, folder)
-        for mutation in mutations:
-            _mutate_sweep(folder, mutation)
-        before = snapshot(folder)
+    with damaged_sweep(mutations) as (folder, before):
         try:
             with time_limit():
                 collect.collect_primitives(TINY, folder, resume=True, progress=False, figures=False,

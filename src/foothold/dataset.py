@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
 import re
 import zipfile
@@ -266,12 +265,7 @@ def read_manifest(run_dir: str | os.PathLike) -> dict[str, Any]:
     path = Path(run_dir) / MANIFEST_NAME
     if not path.is_file():
         raise DatasetError(f"{run_dir} holds no {MANIFEST_NAME}: not a dataset run folder")
-    try:
-        manifest = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{path} is not valid JSON: {exc}") from exc
-    if not isinstance(manifest, dict):
-        raise DatasetError(f"{path} does not hold a JSON object")
+    manifest = runs.read_json_object(path, DatasetError)
     if manifest.get("format") != DATASET_FORMAT:
         raise DatasetError(f"{path} has format {manifest.get('format')!r}, expected {DATASET_FORMAT!r}")
     return manifest

@@ -382,14 +382,20 @@ def _release_now(lock: RunLock) -> None:
     lock.release()
 
 
-def _read_json(path: Path) -> dict[str, Any]:
+def read_json_object(path: str | os.PathLike, error: type[Exception], hint: str = "") -> dict[str, Any]:
+    """The JSON object in ``path``, or ``error`` (with ``hint`` appended) when the file is not
+    UTF-8 JSON or holds another JSON value."""
     try:
-        obj = json.loads(path.read_text())
+        obj = json.loads(Path(path).read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise RunError(f"{path} is not readable JSON ({exc}); move the folder aside or choose a new --out") from exc
+        raise error(f"{path} is not readable JSON ({exc}){hint}") from exc
     if not isinstance(obj, dict):
-        raise RunError(f"{path} does not hold a JSON object; choose a new --out")
+        raise error(f"{path} does not hold a JSON object{hint}")
     return obj
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    return read_json_object(path, RunError, "; move the folder aside or choose a new --out")
 
 
 def describe_kept(out: str | os.PathLike) -> str:

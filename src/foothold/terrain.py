@@ -340,11 +340,10 @@ def save_terrain(path: str | Path, terrain: Terrain) -> Path:
 
 
 def _read_sidecar(sidecar: Path) -> dict:
-    try:
-        meta = json.loads(sidecar.read_text())
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise TerrainError(f"{sidecar} is not readable JSON ({exc})") from exc
-    if not isinstance(meta, dict) or meta.get("units") != "m":
+    from foothold.runs import read_json_object
+
+    meta = read_json_object(sidecar, TerrainError)
+    if meta.get("units") != "m":
         raise TerrainError(f"{sidecar} is not a {TERRAIN_FORMAT} sidecar in metres")
     if meta.get("format") == "foothold-terrain/1":
         raise TerrainError(f"{sidecar} is a foothold-terrain/1 sidecar, whose checksum does not cover "
