@@ -343,6 +343,12 @@ def test_implausible_terrains_are_refused(tmp_path):
         rough_terrain(size=(1000.0, 1000.0))  # refused before 298 GiB are asked for
     with pytest.raises(TerrainError, match="smaller than 3 x 3"):
         rough_terrain(size=(0.0, 1.0))
+    with pytest.raises(TerrainError, match="features over"):  # refused in microseconds, not hours
+        rough_terrain(size=(4.0, 4.0), config=terrain.RoughTerrainConfig(stones_per_m2=500.0))
+    for bad in ({"z_max": 0.0}, {"z_min": 0.0}, {"z_max": 2.0}, {"stones_per_m2": 1e9},
+                {"stone_radius": (0.03, 0.01)}, {"mild_hill_sigma": (0.0, 1.0)}):
+        with pytest.raises(TerrainError, match=next(iter(bad))):
+            terrain.RoughTerrainConfig(**bad)
 
 
 def test_an_old_sidecar_is_refused_with_a_way_out(tmp_path):

@@ -36,7 +36,7 @@ class FitRunConfig:
             raise ScorerFormatError(f"evolve must be an EvolveConfig, got {type(self.evolve).__name__}")
         check_float(self.threshold_quantile, "threshold_quantile", error=ScorerFormatError, low=0.0,
                     high=1.0, low_open=True)
-        check_float(self.k, "k", error=ScorerFormatError, low=0.0, high=1e6)
+        ScorerConfig(k=self.k)  # the scorer's own bounds on k, checked before any work
 
 
 def samples_matrix(samples, features: tuple[str, ...]):

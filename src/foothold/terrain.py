@@ -35,6 +35,7 @@ CELL_RANGE = (1e-4, 0.1)  # m: 0.1 mm to 10 cm cells
 MAX_COORDINATE = 1000.0  # m: |origin| (and any query point) within a kilometre of the world origin
 MAX_CELLS = 2**22  # cells of one grid (2048 x 2048: 10 m x 10 m at 5 mm), ~16 MiB of float32
 ROUGH_MAX_SIDE = 4.0  # m: the mock-up's generator does whole-grid work per feature, O(area^2)
+ROUGH_MAX_WORK = 2e9  # features x cells: 4 m x 4 m at 5 mm with the default counts is 6e8
 
 
 def cell_of(xy, origin: tuple[float, float], cell: float) -> np.ndarray:
@@ -478,6 +479,20 @@ class RoughTerrainConfig:
     depression_radius: tuple[float, float] = (0.03, 0.1)  # cosine bowls
     depression_depth: tuple[float, float] = (0.004, 0.015)
 
+    def __post_init__(self):
+        check_float(self.z_max, "z_max", error=TerrainError, low=0.0, high=MAX_ABS_HEIGHT, low_open=True)
+        check_float(self.z_min, "z_min", error=TerrainError, low=-MAX_ABS_HEIGHT, high=0.0)
+        if self.z_min == 0:
+            raise field_error(TerrainError, "z_min", "must be below 0 (the mock-up has depressions)")
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if field.name.endswith("_per_m2"):  # each feature is composed over the whole grid
+                check_float(value, field.name, error=TerrainError, low=0.0, high=1000.0)
+            elif isinstance(value, tuple):  # (low, high) ranges of sizes and heights, m
+                low, high = check_floats(value, field.name, 2, error=TerrainError, low=0.0, high=MAX_ABS_HEIGHT)
+                if not 0 < low <= high:
+                    raise field_error(TerrainError, field.name, f"must be a range 0 < low <= high, got {value}")
+
 
 def _count(rng: np.random.Generator, per_m2: float, area: float) -> int:
     return int(rng.poisson(per_m2 * area))
@@ -494,12 +509,15 @@ def rough_terrain(seed: int = 0, size: tuple[float, float] = (1.6, 1.6), *,
     sx, sy = check_floats(size, "size", 2, error=TerrainError, low=0.0, high=ROUGH_MAX_SIDE)
     if not (sx >= 2 * cell and sy >= 2 * cell):
         raise field_error(TerrainError, "size", f"of {size} m is smaller than 3 x 3 cells of {cell} m")
-    if not (config.z_max > 0 > config.z_min):
-        raise TerrainError(f"need z_max > 0 > z_min, got {config.z_max}, {config.z_min}")
     cols, rows = int(round(sx / cell)) + 1, int(round(sy / cell)) + 1
     check_grid_size(rows, cols)
     # about a dozen float64 whole-grid arrays live at once while features are composed
     check_memory(12 * 8 * rows * cols, "size", f"a rough terrain of {rows} x {cols} cells", error=TerrainError)
+    features = sum(getattr(config, f.name) for f in dataclasses.fields(config) if f.name.endswith("_per_m2"))
+    if features * sx * sy * rows * cols > ROUGH_MAX_WORK:
+        raise field_error(TerrainError, "size", f"of {sx} x {sy} m would compose about "
+                                                f"{features * sx * sy:.0f} features over {rows * cols} "
+                                                f"cells each, more than this generator is meant for")
     rng = np.random.default_rng(seed)
     x = (np.arange(cols) - (cols - 1) / 2) * cell  # m, world frame, centred on the origin
     y = (np.arange(rows) - (rows - 1) / 2) * cell
