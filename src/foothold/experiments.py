@@ -199,6 +199,7 @@ def load_strategy(strategy: str) -> tuple[str, dict]:
     return "scorer", {"scorer": Scorer.load(path)}
 
 
+@runs.locked_stage
 def walk_run(config: WalkRunConfig, out, *, progress: bool = True) -> dict:
     """``foothold walk``: ``runs`` walks with one strategy -> results.json, stances.npz,
     walks.npz, the accumulated slippage and the trunk paths (PNG) in run folder ``out``."""

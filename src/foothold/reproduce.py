@@ -84,6 +84,7 @@ def preset(name: str) -> ReproduceConfig:
     return registry[name]
 
 
+@runs.locked_stage
 def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
     """Runs every stage into ``out``; returns the summary (also ``summary.json``)."""
     from foothold import fit

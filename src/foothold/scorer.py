@@ -178,10 +178,14 @@ class ScorerConfig:
     support_bins: int = SUPPORT_BINS  # bins a cell's K may lie from the nearest populated one
 
     def __post_init__(self):
-        if not (np.isfinite(self.k) and self.k >= 0):
-            raise ScorerFormatError(f"k must be finite and >= 0, got {self.k}")
-        if int(self.support_bins) != self.support_bins or self.support_bins < 0:
-            raise ScorerFormatError(f"support_bins must be an integer >= 0, got {self.support_bins}")
+        from foothold.bounds import check_float
+
+        check_float(self.k, "k", error=ScorerFormatError, low=0.0, high=1e6)
+        # +inf (no weak-cell exclusion) is a setting; NaN would switch the exclusion off unseen
+        check_float(self.q_threshold, "q_threshold", error=ScorerFormatError, allow_inf=True)
+        check_float(self.bounds_tolerance, "bounds_tolerance", error=ScorerFormatError, low=0.0, high=1.0)
+        if int(self.support_bins) != self.support_bins or not 0 <= self.support_bins <= 64:
+            raise ScorerFormatError(f"support_bins must be an integer in [0, 64], got {self.support_bins}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -302,7 +306,7 @@ class Scorer:
             support = None if grid is None else Support.from_bins(grid["edges"], grid["occupied"])
             return cls(surface, config, tuple(str(f) for f in obj["features"]), support,
                        str(obj["feature_surface"]), float(obj["foot_radius"]))
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:  # Overflow: float(10**400)
             if isinstance(exc, ScorerFormatError):
                 raise
             raise ScorerFormatError(f"malformed scorer: {type(exc).__name__}: {exc}") from exc

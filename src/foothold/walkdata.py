@@ -13,6 +13,7 @@ cell's K1..K4 on the foot surface, f, the sliding at the contact and its slippag
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -75,6 +76,37 @@ def _manifest(config: WalkDataConfig, meta: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _shard_runs(config: WalkDataConfig, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Run indices of shard ``index`` padded to ``runs_per_shard`` with its last run; valid mask."""
+    first = index * config.runs_per_shard
+    real = np.arange(first, min(first + config.runs_per_shard, config.runs))
+    runs_ = np.concatenate([real, np.full(config.runs_per_shard - real.size, real[-1])])
+    return runs_, np.arange(config.runs_per_shard) < real.size
+
+
+def _kept_records(out: Path, manifest: dict[str, Any], config: WalkDataConfig) -> list[dict[str, Any]]:
+    """Shard records of an earlier run worth keeping: well formed, the first of their index, a
+    file matching its checksum that holds exactly the runs the plan gives that shard (the record
+    is recomputed from the file); anything else is walked again."""
+    kept: dict[int, dict[str, Any]] = {}
+    records = manifest.get("shards", [])
+    for rec in records if isinstance(records, list) else []:
+        if dataset.record_problem(rec, config.n_shards, "walk") or rec["index"] in kept:
+            continue
+        path = out / rec["name"]
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != rec["sha256"]:
+            continue
+        try:
+            checked = dataset.decode_shard(data, int(rec["n_trials"]), where=path, kind="walk")
+        except dataset.DatasetError:
+            continue
+        run_index, valid = _shard_runs(config, rec["index"])
+        if set(np.unique(checked["trial"][checked["trial"] >= 0])) == set(run_index[valid].tolist()):
+            kept[rec["index"]] = dataset.shard_record(rec["index"], data, checked, "walk")._asdict()
+    return [kept[i] for i in sorted(kept)]
+
+
 def shard_arrays(rows: walk_sim.Stances, run_index: np.ndarray, valid: np.ndarray, terrain) -> dict[str, np.ndarray]:
     """The shard fields (dataset.WALK_FIELDS) of a batch's stances; ``run_index`` (W,) of its
     walkers, ``valid`` (W,) False for padding copies."""
@@ -92,6 +124,7 @@ def shard_arrays(rows: walk_sim.Stances, run_index: np.ndarray, valid: np.ndarra
     return arrays
 
 
+@runs.locked_stage
 def collect_walk(config: WalkDataConfig, out: str | os.PathLike, *, resume: bool = False,
                  backend: str = "auto", progress: bool = True) -> Path:
     """Runs (or resumes) the random-foothold walks into dataset run folder ``out``."""
@@ -109,8 +142,7 @@ def collect_walk(config: WalkDataConfig, out: str | os.PathLike, *, resume: bool
         old = dataset.read_manifest(out)
         if old.get("config_hash") != manifest["config_hash"] or old.get("engine") != manifest["engine"]:
             raise runs.RunError(f"{out}: its shards come from another config or engine; start a new folder")
-        manifest["shards"] = [r for r in old.get("shards", [])
-                              if (out / r["name"]).is_file() and dataset.file_sha256(out / r["name"]) == r["sha256"]]
+        manifest["shards"] = _kept_records(out, old, config)
     done = {int(r["index"]) for r in manifest["shards"]}
     prepared = walk.prepare_terrain(terrain)
     from tqdm.auto import tqdm
@@ -120,10 +152,7 @@ def collect_walk(config: WalkDataConfig, out: str | os.PathLike, *, resume: bool
         for index in range(config.n_shards):
             if index in done:
                 continue
-            first = index * config.runs_per_shard
-            real = np.arange(first, min(first + config.runs_per_shard, config.runs))
-            run_index = np.concatenate([real, np.full(config.runs_per_shard - real.size, real[-1])])
-            valid = np.arange(config.runs_per_shard) < real.size
+            run_index, valid = _shard_runs(config, index)
             n = run_index.size
             batch = walk_sim.Batch(terrains=(prepared,) * n, choices=np.ones(n, int), starts=starts[run_index],
                                    commands=np.repeat(cmds[None], n, axis=0), index=run_index)
