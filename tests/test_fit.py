@@ -44,6 +44,7 @@ def test_fit_and_score_runs_end_to_end(tmp_path, rng, monkeypatch):
 
     samples = _synthetic_samples(rng)
     monkeypatch.setattr(dataset, "load_samples", lambda run_dir: samples)
+    monkeypatch.setattr(dataset, "feature_surface", lambda run_dir: {"surface": "foot", "foot_radius": 0.008})
     config = fit.FitRunConfig(data="runs/synthetic", features=("k1", "k2"), evolve=SMALL_FIT)
     fitted = fit.fit_run(config, tmp_path / "fit", progress=False)
     for name in ("scorer.json", "fit.json", "pf.npz", "decision_surface.png", "config.json", "meta.json"):

@@ -278,6 +278,15 @@ def summarise_counts(records: list[Mapping[str, Any]], kind: str = "primitive_sw
     }
 
 
+def feature_surface(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """Where a dataset's K1..K3 were computed: ``{"surface": "foot", "foot_radius": r}`` (the
+    foot surface, foothold.foot_surface) or ``{"surface": "terrain"}`` (the grid itself)."""
+    where = read_manifest(run_dir).get("feature_surface", {"surface": "terrain"})
+    if not isinstance(where, dict) or where.get("surface") not in ("foot", "terrain"):
+        raise DatasetError(f"{run_dir}: feature_surface must name 'foot' or 'terrain', got {where!r}")
+    return where
+
+
 def write_manifest(run_dir: str | os.PathLike, manifest: Mapping[str, Any]) -> None:
     runs.atomic_write_json(Path(run_dir) / MANIFEST_NAME, dict(manifest))
 

@@ -64,7 +64,7 @@ def fit_run(config: FitRunConfig, out: str | os.PathLike, *, progress: bool = Tr
                             progress=progress)
     surface.metadata.update(n_samples=int(len(r)), data=str(config.data))
     threshold = float(np.quantile(pf.mean, config.threshold_quantile))
-    where = dataset.read_manifest(config.data).get("feature_surface", {"surface": "terrain"})
+    where = dataset.feature_surface(config.data)
     scorer = Scorer(surface, ScorerConfig(k=config.k, q_threshold=threshold), tuple(config.features),
                     support=Support.from_bins(pf.edges, pf.index),
                     feature_surface=where["surface"],
