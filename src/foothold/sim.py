@@ -31,7 +31,7 @@ import dataclasses
 import functools
 import os
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import mujoco
 import numpy as np
@@ -216,6 +216,15 @@ def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0
     ``config`` is the physics ``model`` was built with (:func:`build_model`); MJX-JAX also takes
     its contacts per foot-terrain pair and sphere-hfield test from it (foothold.mjx_collision;
     MuJoCo C keeps its own)."""
+    return simulate_async(model, hfield, qpos0, qvel0, ctrl, marks, config, backend).result()
+
+
+def simulate_async(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0: np.ndarray,
+                   ctrl: np.ndarray, marks: tuple[int, ...], config: SimConfig,
+                   backend: str = "auto") -> "PendingRecording":
+    """:func:`simulate`, returning as soon as the work is handed to the engine: MJX-JAX batches
+    run on the devices while the caller goes on (``.result()`` waits); MuJoCo C, which has the
+    host's cores to itself, runs inside ``.result()``."""
     backend = resolve_backend(backend)
     check_model_config(model, config)
     ctrl = np.asarray(ctrl, np.float32)
@@ -225,8 +234,8 @@ def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0
         raise ValueError(f"marks {marks} fall outside the {n_steps} steps")
     if hfield.shape != (n_world, model.nhfielddata):
         raise ValueError(f"hfield data must be ({n_world}, {model.nhfielddata}), got {hfield.shape}")
-    if backend == "c":
-        return _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks)
+    if backend == "c":  # run when its result is asked for: the caller's host work comes first
+        return PendingRecording(lambda: _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks))
     return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl="jax" if backend == "mjx" else "warp",
                          contacts=config.mjx_contacts, collider=config.mjx_collider)
 
@@ -248,7 +257,10 @@ def check_model_config(model: mujoco.MjModel, config: SimConfig) -> None:
 
 # --- MuJoCo C --------------------------------------------------------------------------------
 
-def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = 128) -> Recording:
+C_CHUNK = 128  # worlds per mujoco.rollout call: the MjModel copies and recordings of one call
+
+
+def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK) -> Recording:
     from mujoco import rollout
 
     n_world, n_steps, _ = ctrl.shape
@@ -325,31 +337,83 @@ def _upright(quat):
 
 # --- MJX -------------------------------------------------------------------------------------
 
+class PendingRecording:
+    """A rollout under way: :meth:`result` waits for it and returns the :class:`Recording`
+    (once; later calls return the same one). MJX-JAX hands its batches to the devices and
+    returns at once (JAX dispatches asynchronously), so the host can plan the next batch
+    meanwhile; MuJoCo C runs in :meth:`result`."""
+
+    def __init__(self, finish: Callable[[], Recording]):
+        self._finish, self._result = finish, None
+
+    def result(self) -> Recording:
+        if self._result is None:
+            self._result, self._finish = self._finish(), None
+        return self._result
+
+
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
-                  collider: str = "prisms") -> Recording:
+                  collider: str = "prisms") -> PendingRecording:
+    """Dispatches the batch in chunks over the batch mesh of every local device
+    (``foothold.devices``): a chunk is ``devices.device_batch`` worlds per device (on XLA:CPU at
+    most ``MJX_CPU_CHUNK[collider]``), the last one padded with copies of the last world so
+    that one program (one compile) serves all."""
     import jax
 
+    from foothold import devices
+
     n_world, n_steps, _ = ctrl.shape
-    on_cpu = jax.default_backend() == "cpu"
-    chunk = min(n_world, MJX_CPU_CHUNK[collider]) if on_cpu else n_world
-    runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider)
+    mesh = devices.batch_mesh()
+    chunk = devices.device_batch(n_world, mesh.size, jax.default_backend(), MJX_CPU_CHUNK[collider]) * mesh.size
+    runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh)
+    sharding = devices.batch_sharding(mesh)
+    inputs = (np.asarray(hfield, np.float32), np.asarray(qpos0, np.float32), np.asarray(qvel0, np.float32), ctrl)
     parts = []
     for start in _chunks(n_world, chunk, "MJX rollout"):
-        idx = np.arange(start, start + chunk).clip(max=n_world - 1)  # pad with the last world
-        out = runner(hfield[idx], np.asarray(qpos0, np.float32)[idx],
-                     np.asarray(qvel0, np.float32)[idx], ctrl[idx])
-        keep = min(chunk, n_world - start)
-        parts.append(Recording(*(np.asarray(f)[:keep] for f in out)))
-    return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+        idx = devices.pad_index(start, chunk, n_world)
+        out = runner(*(jax.device_put(x[idx], sharding) for x in inputs))
+        parts.append((out, min(chunk, n_world - start)))
+
+    def finish() -> Recording:
+        kept = [Recording(*(np.asarray(f)[:keep] for f in out)) for out, keep in parts]
+        return Recording(*(np.concatenate(f, axis=0) for f in zip(*kept)))
+
+    return PendingRecording(finish)
+
+
+# XLA's working set of one MJX-JAX world inside the rollout, in units of that world's mjx.Data:
+# the compiled runner's temporary bytes grow by 3.8 Data per world on XLA:CPU (memory analysis,
+# batches of 2 and 4 worlds); 4 leaves a little room for an accelerator's other fusions
+MJX_WORKSPACE_DATAS = 4.0
+
+
+def mjx_world_bytes(model: mujoco.MjModel, n_steps: int, n_marks: int = 4) -> int:
+    """Device memory one world of a rollout of ``n_steps`` takes (bytes): its inputs (height
+    field, initial state, ``n_steps`` of joint targets), its recording at ``n_marks`` marks,
+    and :data:`MJX_WORKSPACE_DATAS` copies of its ``mjx.Data`` for the working set. What
+    ``collect`` sizes shards by on a GPU (``devices.batch_for_memory``)."""
+    import jax
+    from mujoco import mjx
+
+    mx = mjx.put_model(model)
+    data = jax.eval_shape(lambda: mjx.make_data(mx))
+    data_bytes = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(data))
+    inputs = 4 * (model.nhfielddata + model.nq + model.nv + int(n_steps) * model.nu)
+    outputs = 4 * (int(n_marks) * (6 * 3 + 6 * 3 + 6 + 7) + 3)
+    return int(inputs + outputs + MJX_WORKSPACE_DATAS * data_bytes)
 
 
 _RUNNERS: dict = {}
 
 
 def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
-                collider: str = "prisms"):
-    """Jitted batched rollout for one (model, shape, collider) signature, compiled once per process."""
-    key = (id(model), n_steps, marks, batch, impl, contacts, collider)
+                collider: str = "prisms", mesh=None):
+    """Jitted batched rollout for one (model, shape, collider, mesh) signature, compiled once
+    per process; its inputs and outputs are split over ``mesh`` along the batch axis."""
+    from foothold import devices
+
+    mesh = devices.batch_mesh() if mesh is None else mesh
+    key = (id(model), n_steps, marks, batch, impl, contacts, collider, devices.mesh_key(mesh))
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
@@ -412,12 +476,13 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
     batched = jax.vmap(one_world, in_axes=(in_axes, 0, 0, 0))
 
-    @jax.jit
     def run(hfield_data, qpos0, qvel0, ctrl):
         # MJX reads its collider table while tracing: ours for this trace only, then MJX's again
         scope = mjx_collision.use(contacts, collider) if impl == "jax" else contextlib.nullcontext()
         with scope:  # one Model whose hfield_data carries the batch axis; every other leaf is shared
             return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
+
+    run = devices.batch_map(run, mesh)  # each device rolls out its slice of the batch
 
     _RUNNERS[key] = (run, model)  # keep the model alive so its id stays unique
     return run

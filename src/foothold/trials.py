@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foothold import features, foot_surface, robot, sim
+from foothold import devices, features, foot_surface, robot, sim
 from foothold.status import STATUS
 from foothold.terrain import cell_of as terrain_cell_of
 
@@ -233,7 +233,8 @@ def resting_heights(heights: np.ndarray, footholds: np.ndarray) -> np.ndarray:
     of the foothold cells ``footholds (B, k, 2)`` (``foothold.foot_surface``, exact for
     MuJoCo's height-field surface)."""
     rc = world_xy_to_rc(footholds)
-    return np.asarray(_resting_centres(np.asarray(heights, np.float32), rc.astype(np.int32)), np.float64)
+    with devices.on_host():  # host work: beside the accelerator's physics, the same on every machine
+        return np.asarray(_resting_centres(np.asarray(heights, np.float32), rc.astype(np.int32)), np.float64)
 
 
 class TrialPlan(NamedTuple):
@@ -297,11 +298,12 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     ground_z = foot_z - robot.FOOT_RADIUS
     trunk_z = ground_z.mean(axis=1) + config.height
     d = batch.direction  # (B, 2)
-    ctrl, q0, ok = _joint_targets(
-        jnp.asarray(batch.footholds, jnp.float32), jnp.asarray(foot_z, jnp.float32),
-        jnp.asarray(trunk_z, jnp.float32), jnp.asarray(d, jnp.float32),
-        jnp.asarray(progress * config.step_length, jnp.float32), jnp.asarray(lift, jnp.float32),
-        config.dt)
+    with devices.on_host():  # the plan is host work, on the host's CPU whatever the accelerator
+        ctrl, q0, ok = _joint_targets(
+            jnp.asarray(batch.footholds, jnp.float32), jnp.asarray(foot_z, jnp.float32),
+            jnp.asarray(trunk_z, jnp.float32), jnp.asarray(d, jnp.float32),
+            jnp.asarray(progress * config.step_length, jnp.float32), jnp.asarray(lift, jnp.float32),
+            config.dt)
     trunk0 = np.concatenate([progress[0] * config.step_length * d, trunk_z[:, None]], axis=1)
     qpos0 = np.concatenate([trunk0, np.tile([1.0, 0, 0, 0], (n, 1)), np.asarray(q0)], axis=1)
     disp = np.concatenate([config.step_length * d, np.zeros((n, 1))], axis=1)  # B's trunk move
@@ -324,12 +326,13 @@ def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndar
     z = np.asarray(heights, np.float32)
     rc = world_xy_to_rc(footholds).astype(np.int32)  # (B, 6, 2)
     block = np.clip(rc[:, :, None, :] + _BLOCK, 0, np.array(WORLD_SHAPE) - 1)  # (B, 6, 9, 2)
-    surface = np.asarray(_resting_centres(z, block)) - robot.FOOT_RADIUS
     terrain = z[np.arange(z.shape[0])[:, None, None], block[..., 0], block[..., 1]]
     f = np.asarray(f_dir, np.float32)
     k4 = np.linalg.norm(footholds - nominal_world_footholds()[None], axis=-1)
-    on_surface = np.asarray(features.ring_features(surface, WORLD_CELL, f))
-    on_terrain = np.asarray(features.ring_features(terrain, WORLD_CELL, f))
+    with devices.on_host():
+        surface = np.asarray(_resting_centres(z, block)) - robot.FOOT_RADIUS
+        on_surface = np.asarray(features.ring_features(surface, WORLD_CELL, f))
+        on_terrain = np.asarray(features.ring_features(terrain, WORLD_CELL, f))
     return (np.concatenate([on_surface, k4[..., None]], axis=-1).astype(np.float32),
             on_terrain.astype(np.float32))
 
@@ -349,9 +352,34 @@ def rollout(model, hfield: np.ndarray, plan: TrialPlan, config: TrialConfig,
                         backend=sim.resolve_backend(config.backend))
 
 
+def rollout_async(model, hfield: np.ndarray, plan: TrialPlan, config: TrialConfig,
+                  qvel0: np.ndarray) -> sim.PendingRecording:
+    """:func:`rollout` handed to the engine without waiting for it (``sim.simulate_async``)."""
+    return sim.simulate_async(model, hfield, plan.qpos0, qvel0, plan.ctrl, plan.marks, config=config.sim,
+                              backend=sim.resolve_backend(config.backend))
+
+
+class PendingTrials(NamedTuple):
+    """A batch of trials whose physics runs (:func:`start_trials`); :func:`finish_trials`
+    waits for it and computes the results."""
+
+    batch: TrialBatch  # validated
+    config: TrialConfig
+    plan: TrialPlan
+    recording: sim.PendingRecording
+
+
 def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
                initial_qvel: np.ndarray | None = None) -> TrialResult:
     """Runs one stance trial per world of ``batch`` on ``config.backend``."""
+    return finish_trials(start_trials(batch, config, initial_qvel=initial_qvel))
+
+
+def start_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
+                 initial_qvel: np.ndarray | None = None) -> PendingTrials:
+    """The host half of :func:`run_trials` before the physics (checks, plan, height fields),
+    then the physics handed to the engine: MJX-JAX returns while its devices work, so a
+    caller can prepare the next batch meanwhile (``collect`` does)."""
     batch = validate_batch(batch)
     n = batch.heights.shape[0]
     model = world_model(config)
@@ -359,7 +387,15 @@ def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
     if qvel0.shape != (n, model.nv):
         raise TrialError(f"initial_qvel must be ({n}, {model.nv}), got {qvel0.shape}")
     plan = plan_trials(batch, config)
-    rec = rollout(model, sim.hfield_batch(batch.heights), plan, config, qvel0)
+    return PendingTrials(batch, config, plan, rollout_async(model, sim.hfield_batch(batch.heights), plan, config,
+                                                            qvel0))
+
+
+def finish_trials(pending: PendingTrials) -> TrialResult:
+    """Waits for the physics of :func:`start_trials` and turns its recording into results."""
+    batch, config, plan = pending.batch, pending.config, pending.plan
+    n = batch.heights.shape[0]
+    rec = pending.recording.result()
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])[None, :, None]
 
     def loaded_phase(marked):  # (B, M, 6, ...) at the marks -> (start, end) of each foot's phase

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from foothold import contact, gait, robot, sim, walk
+from foothold import contact, devices, gait, robot, sim, walk
 from foothold.status import STATUS
 
 
@@ -154,15 +154,23 @@ def _run_mjx(prepared, batch, config, scorers, impl) -> Walks:
         return out
 
     batched = jax.vmap(one, in_axes=(in_axes, 0, 0, 0, 0, 0, 0))
+    # walkers split over the local devices (foothold.devices), padded with copies of the last one
+    mesh = devices.batch_mesh()
+    sharding = devices.batch_sharding(mesh)
+    n_walkers, n_steps = commands.shape[:2]
+    size = devices.device_batch(n_walkers, mesh.size, jax.default_backend()) * mesh.size
+    pad = devices.pad_index(0, size, n_walkers)
 
-    @jax.jit
     def go(hfield_data, *args):
         with scope():  # MJX reads its collider table while tracing
             return batched(mx.replace(hfield_data=hfield_data), *args)
 
-    rec, slide, path, poses, up, finite = go(jnp.asarray(hfield), centres, state0, jnp.asarray(qpos0, jnp.float32),
-                                             commands, commands_next, jnp.asarray(batch.choices, jnp.int32))
-    n_walkers, n_steps = commands.shape[:2]
+    go = devices.batch_map(go, mesh)
+
+    inputs = (hfield, centres, state0, np.asarray(qpos0, np.float32), commands, commands_next,
+              np.asarray(batch.choices, np.int32))
+    out = go(*jax.tree_util.tree_map(lambda x: jax.device_put(x[pad], sharding), inputs))
+    rec, slide, path, poses, up, finite = jax.tree_util.tree_map(lambda x: x[:n_walkers], out)
     return _walks(rec, slide, path, poses, up, np.cumprod(np.asarray(finite), axis=1).astype(bool),
                   n_walkers * (config.settle_ticks + n_steps * ticks) * cs)
 

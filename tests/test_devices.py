@@ -1,0 +1,151 @@
+"""Devices (foothold.devices): the compilation cache folder, batch sizes by device count and
+memory, process groups; MJX rollouts split over two (XLA:CPU host) devices give the bytes of one
+device, walks agree within a stated tolerance (slow)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from foothold import devices
+
+# Walks on two XLA:CPU host devices against one (slow test): XLA:CPU compiles the two-device
+# program with other loop splits than the one-device one, and a walker's last bits depend on its
+# lane there (devices.device_batch), so walkers in some lanes end a few micrometres apart
+# (1.3e-5 m of trunk position after three steps, measured); the footholds chosen are the same
+WALK_DEVICE_TOLERANCE = 1e-4  # m
+
+
+def test_cache_folder_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.delenv(devices.CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert devices.cache_dir() == tmp_path / "xdg" / "foothold" / "jax"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert devices.cache_dir() == Path(os.path.expanduser("~")) / ".cache" / "foothold" / "jax"
+    monkeypatch.setenv(devices.CACHE_ENV, str(tmp_path / "mine"))
+    assert devices.cache_dir() == tmp_path / "mine"
+    for off in ("off", "0", "OFF", "none"):
+        monkeypatch.setenv(devices.CACHE_ENV, off)
+        assert devices.cache_dir() is None
+
+
+def test_cache_is_set_before_jax_starts(tmp_path):
+    """In a fresh process the commands set JAX's cache through its environment (jax not imported
+    yet); the folder is made and JAX uses it."""
+    code = ("import sys; from foothold import devices; folder = devices.use_compilation_cache(); "
+            "assert 'jax' not in sys.modules; import jax; print(folder, jax.config.jax_compilation_cache_dir, "
+            "jax.config.jax_persistent_cache_min_compile_time_secs)")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env[devices.CACHE_ENV] = str(tmp_path / "cache")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    folder, used, min_s = run.stdout.split()
+    assert folder == used == str(tmp_path / "cache") and float(min_s) == devices.CACHE_MIN_COMPILE_S
+    assert (tmp_path / "cache").is_dir()
+    env[devices.CACHE_ENV] = "off"
+    run = subprocess.run([sys.executable, "-c", code.replace("assert 'jax' not in sys.modules; ", "")],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 0 and run.stdout.split()[0] == "None", run.stderr[-2000:]
+
+
+def test_device_batches_keep_lanes_on_the_cpu_and_split_on_accelerators():
+    # XLA:CPU: the per-device program of one device, whatever the count
+    assert devices.device_batch(100, 1, "cpu", 32) == devices.device_batch(100, 4, "cpu", 32) == 32
+    assert devices.device_batch(5, 2, "cpu", 32) == 5
+    assert devices.device_batch(5, 2, "cpu") == 5
+    # an accelerator splits the batch evenly
+    assert devices.device_batch(8960, 1, "gpu") == 8960
+    assert devices.device_batch(8960, 3, "gpu") == 2987
+    assert devices.padded(8960, 3) == 8961 and devices.padded(4, 4) == 4
+    np.testing.assert_array_equal(devices.pad_index(4, 4, 6), [4, 5, 5, 5])
+
+
+def test_batch_for_memory():
+    assert devices.batch_for_memory(80 * 2**30, 232_000) == int(0.5 * 80 * 2**30 // 232_000)
+    assert devices.batch_for_memory(10, 1e6) == 1  # at least one item
+    assert devices.batch_for_memory(10_000, 100, share=1.0) == 100
+    for bad in (0, -1, float("nan"), float("inf")):
+        with pytest.raises(devices.DeviceError, match="footprint"):
+            devices.batch_for_memory(10_000, bad)
+    with pytest.raises(devices.DeviceError, match="share"):
+        devices.batch_for_memory(10_000, 100, share=1.5)
+
+
+def test_process_groups_are_bounded_and_split_shards():
+    one = devices.ProcessGroup()
+    assert not one.distributed and one.owns(0) and one.owns(7) and one.broadcast(5) == 5
+    one.barrier("nothing to wait for")
+    group = devices.ProcessGroup(coordinator="node-1.example:8476", num_processes=3, process_id=1)
+    assert [i for i in range(8) if group.owns(i)] == [1, 4, 7]
+    assert devices.ProcessGroup(coordinator="[::1]:1", num_processes=2).distributed
+    for bad, field in ((dict(num_processes=0), "num_processes"), (dict(num_processes=2), "coordinator"),
+                       (dict(num_processes=2, coordinator="host"), "coordinator"),
+                       (dict(num_processes=2, coordinator="host:70000"), "coordinator"),
+                       (dict(num_processes=2, coordinator="host:1", process_id=2), "process_id"),
+                       (dict(num_processes=devices.MAX_PROCESSES + 1, coordinator="h:1"), "num_processes"),
+                       (dict(process_id=-1), "process_id")):
+        with pytest.raises(devices.DeviceError) as err:
+            devices.ProcessGroup(**bad)
+        assert err.value.field == field
+
+
+def test_device_kinds_name_files():
+    import jax
+
+    kind = devices.device_kind(jax.local_devices()[0])
+    assert kind.startswith("cpu-") and kind.endswith("cores") and "/" not in kind
+    record = devices.mesh_record(devices.batch_mesh())
+    assert record["n_devices"] == len(jax.local_devices()) and record["device_kinds"][0] == kind
+
+
+# One MJX-JAX rollout of four trial worlds over 60 steps, two worlds per device (the CPU chunk
+# patched down from 32), on however many host devices XLA_FLAGS gives; the recording as .npz.
+_ROLLOUT = """
+import sys
+import numpy as np
+from foothold import devices, sim, trials
+from foothold.terrain import primitive_grid
+devices.use_compilation_cache(min_compile_s=1.0)
+sim.MJX_CPU_CHUNK["surface"] = 2
+config = trials.TrialConfig(backend="mjx")
+grid = primitive_grid()
+rng = np.random.default_rng(3)
+variants = [grid[i] for i in (37, 95, 150, 270)]
+batch = trials.validate_batch(trials.primitive_batch(variants, rng.uniform(-0.02, 0.02, (4, 6, 2)),
+                                                     np.tile([[1.0, 0.0]], (4, 1))))
+plan = trials.plan_trials(batch, config)
+model = trials.world_model(config)
+rec = sim.simulate(model, sim.hfield_batch(batch.heights), plan.qpos0, np.zeros((4, model.nv)),
+                   plan.ctrl[:, :60], (10, 30, 45, 59), config=config.sim, backend="mjx")
+import jax
+assert len(jax.local_devices()) == int(sys.argv[2]), jax.local_devices()
+np.savez(sys.argv[1], **rec._asdict())
+"""
+
+
+def _host_devices_env(n: int) -> dict:
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
+    env["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={n}"])
+    return env
+
+
+def test_mjx_rollout_on_two_host_devices_matches_one_byte_for_byte(tmp_path):
+    """The batch split over two devices (devices.batch_map: one device's program per device,
+    every world in its own lane) gives exactly the recording of one device, padding included."""
+    out = {}
+    for n in (1, 2):
+        out[n] = tmp_path / f"rollout_{n}.npz"
+        run = subprocess.run([sys.executable, "-c", _ROLLOUT, str(out[n]), str(n)], capture_output=True,
+                             text=True, env=_host_devices_env(n), timeout=600)
+        assert run.returncode == 0, run.stderr[-3000:]
+    one, two = np.load(out[1]), np.load(out[2])
+    assert one.files == two.files
+    for name in one.files:
+        assert one[name].tobytes() == two[name].tobytes(), name
+    assert np.isfinite(one["feet"]).all()
