@@ -13,13 +13,13 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-# Compiled MJX programs take 14-45 s each on a 2-core CPU; the persistent cache lets a second
-# test run (and CI on a machine that ran the tests before) skip most of that.
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.environ.get("FOOTHOLD_JAX_CACHE", os.path.expanduser("~/.cache/foothold/jax")),
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# Compiling an MJX program takes tens of seconds on a 2-core CPU (README, "Benchmarks"); the
+# persistent cache (foothold.devices, the commands' own: FOOTHOLD_JAX_CACHE names another folder
+# or turns it off) lets a second test run, and CI on a machine that ran the tests before, skip
+# most of that.
+from foothold import devices  # noqa: E402
+
+devices.use_compilation_cache(min_compile_s=1.0)
 
 
 @pytest.fixture(scope="session")

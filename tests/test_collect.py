@@ -396,7 +396,10 @@ def test_cli_refuses_a_folder_in_use_and_reports_a_ctrl_c(tmp_path, capsys, monk
             raise KeyboardInterrupt
         return fake_run_trials(batch, config)
 
-    monkeypatch.setattr(trials, "run_trials", interrupted_on_the_second_batch)
+    # the sweep starts a batch's trials (trials.start_trials) and finishes them later
+    # (trials.finish_trials), planning the next batch in between
+    monkeypatch.setattr(trials, "start_trials", lambda batch, config: (batch, config))
+    monkeypatch.setattr(trials, "finish_trials", lambda started: interrupted_on_the_second_batch(*started))
     monkeypatch.setattr(collect, "write_figures", lambda out: [])
     assert cli.main(args) == cli.EXIT_INTERRUPT
     err = capsys.readouterr().err
@@ -418,7 +421,7 @@ def test_cli_refuses_a_folder_in_use_and_reports_a_ctrl_c(tmp_path, capsys, monk
     finally:
         holder.stdin.close()
         holder.wait(timeout=30)
-    monkeypatch.setattr(trials, "run_trials", fake_run_trials)
+    monkeypatch.setattr(trials, "finish_trials", lambda started: fake_run_trials(*started))
     assert cli.main([*args, "--resume"]) == 0
     assert dataset.read_manifest(out)["complete"] and len(shard_bytes(out)) == 2
 
@@ -457,3 +460,77 @@ def test_sigint_during_a_real_sweep_ends_in_one_line(tmp_path):
     # what was kept is consistent (the resume itself is tested in-process above)
     assert dataset.check_manifest(dataset.read_manifest(out))
     assert (out / runs.LOCK_NAME).read_text() == ""  # released on the way out
+
+
+# --- several processes, several devices (issue 18) ----------------------------------------
+
+_GROUP_MEMBER = """
+import dataclasses, sys, time
+from foothold import collect, devices, trials
+TINY = collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
+                           trial=dataclasses.replace(trials.TrialConfig(), backend="c"))
+def slow(batch, config):
+    time.sleep(1.0)
+    return trials.run_trials(batch, config)
+group = devices.ProcessGroup(coordinator=sys.argv[2], num_processes=2, process_id=int(sys.argv[3]))
+collect.collect_primitives(TINY, sys.argv[1], progress=False, figures=False, run_batch=slow, processes=group)
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
+def test_a_sweep_run_as_two_processes_ends_with_the_shards_of_one(clean_tiny, tmp_path):
+    """Two local processes and a coordinator on localhost (jax.distributed) share one run
+    folder: process 0 computes shards 0 and 2, process 1 shard 1, into one manifest; while they
+    run, the folder refuses any other writer; at the end the shards are byte-identical to one
+    process's, and a resume by one process finds nothing left to do."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "two"
+    coordinator = f"localhost:{_free_port()}"
+    procs = [subprocess.Popen([sys.executable, "-c", _GROUP_MEMBER, str(out), coordinator, str(i)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    refused = None
+    deadline = time.monotonic() + 240
+    while refused is None and time.monotonic() < deadline and all(p.poll() is None for p in procs):
+        try:
+            if len(json.loads((out / dataset.MANIFEST_NAME).read_text()).get("processes", [])) == 2:
+                with pytest.raises(runs.RunLockedError) as refused:
+                    runs.RunLock.acquire(out)
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+    results = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], results
+    assert refused is not None and "in use by process" in str(refused.value)
+    assert shard_bytes(out) == shard_bytes(clean_tiny)
+    manifest = dataset.read_manifest(out)
+    assert manifest["complete"] and dataset.check_manifest(manifest)
+    assert [p["process_id"] for p in manifest["processes"]] == [0, 1]
+    assert manifest["mesh"]["n_processes"] == 2 and manifest["mesh"]["n_devices"] == 2
+    assert {name: t["process"] for name, t in manifest["timing"].items()} == {
+        dataset.shard_name(0): 0, dataset.shard_name(1): 1, dataset.shard_name(2): 0}
+    assert (out / runs.LOCK_NAME).read_text() == ""  # released cleanly
+    collect.collect_primitives(TINY, out, resume=True, progress=False, figures=False)
+    assert shard_bytes(out) == shard_bytes(clean_tiny)
+
+
+def test_cli_names_a_bad_process_flag(tmp_path, capsys):
+    base = ["collect", "primitives", "--preset", "quick", "--out", str(tmp_path / "x"), "--backend", "c"]
+    for extra, flag in ((["--num-processes", "2"], "--coordinator"),
+                        (["--num-processes", "2", "--coordinator", "localhost:1", "--process-id", "2"],
+                         "--process-id"),
+                        (["--num-processes", "0"], "--num-processes"),
+                        (["--shard-trials", "0"], "--shard-trials")):
+        assert cli.main([*base, *extra]) == 2
+        err = capsys.readouterr().err
+        assert flag in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x").exists()

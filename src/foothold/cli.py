@@ -216,6 +216,10 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     prim.add_argument("--renders", action="store_true",
                       help="at the end, close-ups of a few feet per class into OUT/renders/ "
                            "(as `foothold render trials`; needs --backend c)")
+    prim.add_argument("--shard-trials", type=_auto_or_int, default="auto",
+                      help="trials per shard (one device batch): auto = from the devices' free memory "
+                           "on a GPU, the preset's elsewhere; or a number (default auto)")
+    _process_flags(prim)
     _leaf(prim, _cmd_collect_primitives)
     walks = sweeps.add_parser(
         "walk", help="random-foothold walks on a rough terrain -> the same sharded dataset format (§4.1, 1st strategy)")
@@ -243,6 +247,31 @@ def _cmd_collect_walk(args: argparse.Namespace) -> int:
     return 0
 
 
+def _auto_or_int(text: str) -> str | int:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a whole number, got {text!r}") from None
+
+
+def _process_flags(parser: argparse.ArgumentParser) -> None:
+    """Flags of a multi-process run (jax.distributed; README "Several processes or hosts")."""
+    parser.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                        help="coordination service of a multi-process run, served by process 0")
+    parser.add_argument("--num-processes", type=int, default=1,
+                        help="processes of the run, each on its own devices (default 1)")
+    parser.add_argument("--process-id", type=int, default=0, help="this process, 0 .. N-1 (default 0)")
+
+
+def _process_group(args: argparse.Namespace):
+    from foothold import devices
+
+    return devices.ProcessGroup(coordinator=args.coordinator, num_processes=args.num_processes,
+                                process_id=args.process_id)
+
+
 def _cmd_collect_primitives(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -255,6 +284,7 @@ def _cmd_collect_primitives(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, seed=args.seed)
     out = collect.collect_primitives(config, args.out, resume=args.resume, max_shards=args.max_shards,
                                      progress=not args.no_progress, renders=args.renders,
+                                     shard_trials=args.shard_trials, processes=_process_group(args),
                                      **_given(args, "backend"))
     print(out)
     return 0
@@ -545,6 +575,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     previous = _on_sigterm()
     try:
+        from foothold import devices
+
+        devices.use_compilation_cache()  # FOOTHOLD_JAX_CACHE=off disables it (README)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return _stopped(args, argv, "interrupted (Ctrl-C)", EXIT_INTERRUPT)

@@ -21,8 +21,7 @@ the same bytes as an uninterrupted one; a folder holding another config is refus
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
+import functools
 import os
 import time
 from pathlib import Path
@@ -30,11 +29,12 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from foothold import bounds, dataset, robot, runs, sim, terrain, trials
+from foothold import bounds, dataset, devices, runs, sim, sweep_folder, terrain, trials
 from foothold.status import STATUS
 
 N_FEET = dataset.N_FEET
 MAX_SEED = 2**32 - 1  # seeds are 32-bit, for numpy and JAX alike
+MAX_SHARD_TRIALS = 65_536
 
 
 class SweepConfigError(ValueError):
@@ -68,7 +68,7 @@ class SweepConfig:
         bounds.check_floats(self.directions_deg, "directions_deg", (1, 360), error=err, low=-360.0, high=360.0)
         bounds.check_int(self.repeats, "repeats", error=err, low=1, high=10_000)
         bounds.check_float(self.offset_extent, "offset_extent", error=err, low=0.0, high=0.05, low_open=True)
-        bounds.check_int(self.shard_trials, "shard_trials", error=err, low=1, high=65_536)
+        bounds.check_int(self.shard_trials, "shard_trials", error=err, low=1, high=MAX_SHARD_TRIALS)
         # the plan holds ~40 float64 numbers per trial while it is drawn (offsets of six feet...)
         bounds.check_memory(self.n_trials * 40 * 8, "repeats", f"a plan of {self.n_trials} trials", error=err)
 
@@ -230,98 +230,85 @@ def request_deterministic_xla() -> bool:
     return True
 
 
-def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
-    """Manifest of a sweep; ``meta`` is the run folder's meta.json (versions, device, git)."""
-    return {
-        "format": dataset.DATASET_FORMAT,
-        "kind": "primitive_sweep",
-        "paper_section": "4.1 (second strategy: ground primitives)",
-        "schema": dataset.schema(),
-        "sample_fields": {k: {"unit": u, "doc": d} for k, (u, d) in dataset.SAMPLE_FIELDS.items()},
-        "primitives": list(terrain.PRIMITIVES),
-        # K1..K3 of the samples are computed on the foot surface (foothold.foot_surface)
-        "feature_surface": {"surface": "foot", "foot_radius": robot.FOOT_RADIUS},
-        "status_codes": dict(STATUS),
-        "config": runs.to_jsonable(config),
-        "config_hash": runs.config_hash(config),
-        "seed": config.seed,
-        "backend": config.trial.backend,
-        "engine": sim.engine(config.trial.backend),
-        "dt": config.trial.dt,
-        "versions": meta["versions"],
-        "device": meta["device"],
-        "git_revision": meta["git_revision"],
-        "shard_trials": config.shard_trials,
-        "n_trials": config.n_trials,
-        "n_shards": config.n_shards,
-        "shards": [],
-        # Wall time and env-steps (one world advanced one time step) of run_trials per shard,
-        # compile included where the backend compiled during that shard.
-        "timing": {},
-        "counts": dataset.summarise_counts([]),
-        "complete": False,
-    }
+# "auto" splits a sweep into at least this many shards where the shard size comes from device
+# memory, so that the host plans one shard while the devices run another
+PIPELINE_SHARDS = 2
 
 
-def _kept_records(out: Path, manifest: dict[str, Any], config: SweepConfig) -> list[dict[str, Any]]:
-    """Shard records of an earlier run worth keeping: a well-formed record (dataset.record_problem),
-    the first of its index, whose file still matches its checksum and holds exactly the trials
-    the plan gives that shard. The kept record is recomputed from the file, so counts edited in
-    the manifest are repaired, as are lost or doubled records: anything else is recomputed."""
-    kept: dict[int, dict[str, Any]] = {}
-    records = manifest.get("shards", [])
-    for rec in records if isinstance(records, list) else []:
-        if dataset.record_problem(rec, config.n_shards) or rec["index"] in kept:
-            continue
-        path = out / rec["name"]
-        data = path.read_bytes() if path.is_file() else b""
-        if hashlib.sha256(data).hexdigest() != rec["sha256"]:
-            continue
-        try:
-            checked = dataset.decode_shard(data, config.shard_trials, where=path)
-        except dataset.DatasetError:
-            continue
-        rows, valid = shard_rows(config.n_trials, config.shard_trials, rec["index"])
-        if np.array_equal(checked["trial"], np.where(valid, rows, -1)):
-            kept[rec["index"]] = dataset.shard_record(rec["index"], data, checked)._asdict()
-    return [kept[i] for i in sorted(kept)]
+def shard_trials_for_memory(n_trials: int, n_devices: int, worlds_per_device: int) -> int:
+    """Trials per shard of an ``n_trials`` sweep on ``n_devices`` devices that hold at most
+    ``worlds_per_device`` worlds each: as few shards as memory allows but at least
+    :data:`PIPELINE_SHARDS` (fewer only for fewer trials), equal in size, a multiple of the
+    device count, never more than the devices hold."""
+    n_trials = bounds.check_int(n_trials, "n_trials", error=SweepConfigError, low=1)
+    n_devices = bounds.check_int(n_devices, "n_devices", error=SweepConfigError, low=1)
+    worlds_per_device = bounds.check_int(worlds_per_device, "worlds_per_device", error=SweepConfigError, low=1)
+    cap = worlds_per_device * n_devices
+    n_shards = max(min(PIPELINE_SHARDS, n_trials), -(-n_trials // cap))
+    return min(devices.padded(-(-n_trials // n_shards), n_devices), cap)
 
 
-def _resumable(config: SweepConfig) -> Callable[[Path], None]:
-    """prepare_run's check of a folder to resume: its manifest (if any) is readable and comes
-    from this config and engine."""
-    config_hash, engine = runs.config_hash(config), sim.engine(config.trial.backend)
-
-    def check(out: Path) -> None:
-        if not (out / dataset.MANIFEST_NAME).exists():
-            return
-        old = dataset.read_manifest(out)
-        if old.get("config_hash") != config_hash:
-            raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {config_hash}")
-        # manifests older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not
-        old_engine = old.get("engine", sim.engine("c") if old.get("backend") == "c" else "mjx-jax (stock collider)")
-        if old_engine != engine:
-            raise runs.RunError(f"{out}: its shards came from engine {old_engine!r}, this run uses "
-                                f"{engine!r}; start a new sweep folder")
-
-    return check
-
-
-def _with_shard(config: SweepConfig, record: dataset.ShardRecord, timing: dict[str, Any]):
-    """The manifest change that lists one new shard (dataset.update_manifest)."""
-    def change(manifest: dict[str, Any]) -> dict[str, Any]:
-        others = [r for r in manifest["shards"] if r["index"] != record.index]
-        manifest["shards"] = sorted([*others, record._asdict()], key=lambda r: r["index"])
-        manifest["timing"] = {**manifest.get("timing", {}), record.name: timing}
-        return _with_counts(config, manifest)
-
-    return change
+def resolve_shard_trials(config: SweepConfig, out: Path | None = None, *, resume: bool = False) -> SweepConfig:
+    """``config`` with the shard size of this machine: on devices that report their free
+    memory (GPUs), :func:`shard_trials_for_memory` with ``sim.mjx_world_bytes`` per world;
+    elsewhere (XLA:CPU, MuJoCo C) the config's own ``shard_trials``. A resumed folder keeps the
+    shard size it was started with (its config.json), wherever it resumes."""
+    if resume and out is not None and (out / "config.json").is_file():
+        old = runs.read_json_object(out / "config.json", runs.RunError).get("config", {})
+        size = old.get("shard_trials") if isinstance(old, dict) else None
+        if isinstance(size, int) and not isinstance(size, bool) and 1 <= size <= MAX_SHARD_TRIALS:
+            same = dataclasses.replace(config, shard_trials=size)
+            if runs.to_jsonable(same) == old:
+                return same
+    if config.trial.backend == "c":
+        return config
+    mesh = devices.batch_mesh()
+    free = [devices.free_bytes(d) for d in mesh.devices.flat]
+    if any(f is None for f in free):
+        return config
+    model = trials.world_model(config.trial)
+    n_steps = sum(config.trial.phase_steps().values())
+    per_device = devices.batch_for_memory(min(free), sim.mjx_world_bytes(model, n_steps))
+    return dataclasses.replace(config, shard_trials=shard_trials_for_memory(config.n_trials, mesh.size, per_device))
 
 
-def _with_counts(config: SweepConfig, manifest: dict[str, Any]) -> dict[str, Any]:
-    manifest["counts"] = dataset.summarise_counts(manifest["shards"])
-    manifest["complete"] = len(manifest["shards"]) == config.n_shards
-    return manifest
+class _Shard(NamedTuple):
+    """A shard whose trials run (``_start_shard``), written by ``_finish_shard``."""
+
+    index: int
+    rows: np.ndarray
+    valid: np.ndarray
+    batch: trials.TrialBatch
+    pending: Callable[[], trials.TrialResult]
+    tic: float
+
+
+def _starter(run_batch: RunBatch | None) -> Callable[[trials.TrialBatch, trials.TrialConfig], Callable]:
+    """How a shard's trials start: ``trials.start_trials`` (MJX-JAX batches run on the devices
+    while the host goes on), or an injected ``run_batch``, called when its result is asked for."""
+    if run_batch is None:
+        return lambda batch, config: functools.partial(trials.finish_trials, trials.start_trials(batch, config))
+    return lambda batch, config: functools.partial(run_batch, batch, config)
+
+
+def _start_shard(index: int, plan: SweepPlan, config: SweepConfig, start) -> _Shard:
+    rows, valid = shard_rows(config.n_trials, config.shard_trials, index)
+    grid = terrain.primitive_grid()
+    tic = time.perf_counter()
+    batch = trials.primitive_batch([grid[v] for v in plan.variant[rows]], plan.offset[rows], plan.direction[rows])
+    return _Shard(index, rows, valid, batch, start(batch, config.trial), tic)
+
+
+def _finish_shard(out: Path, shard: _Shard, plan: SweepPlan, config: SweepConfig,
+                  group: devices.ProcessGroup) -> tuple[dataset.ShardRecord, dict[str, Any]]:
+    result = shard.pending()
+    seconds = time.perf_counter() - shard.tic
+    record = dataset.write_shard(out, shard.index, shard_arrays(plan, shard.rows, shard.valid, shard.batch, result))
+    # seconds: this shard's planning, physics and results; with MJX-JAX they overlap the
+    # neighbouring shards' (the host plans shard k + 1 while the devices run shard k)
+    timing = {"seconds": round(seconds, 3), "trials": config.shard_trials,
+              "env_steps": int(result.steps_simulated), "process": group.process_id}
+    return record, dataset.update_manifest(out, sweep_folder.with_shard(config, record, timing))
 
 
 @runs.locked_stage
@@ -336,11 +323,23 @@ def collect_primitives(
     run_batch: RunBatch | None = None,
     figures: bool = True,
     renders: bool = False,
+    shard_trials: int | str = "auto",
+    processes: devices.ProcessGroup | None = None,
 ) -> Path:
     """Runs (or resumes) the primitive sweep into run folder ``out``; returns the folder.
 
     ``max_shards`` computes at most that many new shards in this call (the sweep stays
     resumable); ``run_batch`` replaces ``trials.run_trials`` (tests inject faults through it).
+    ``shard_trials``: "auto" (:func:`resolve_shard_trials`: from device memory on a GPU, the
+    config's elsewhere) or a number of trials per shard. While the devices run one shard's
+    physics the host plans the next (``trials.start_trials``) and writes the last.
+
+    ``processes``: this process's place in a multi-process run (``devices.ProcessGroup``,
+    ``jax.distributed``): process 0 prepares the folder and holds its lock, the others join it
+    (shared lock, ``runs.join_run``); shard i is computed by process i mod N, each process
+    adds its shards to the one manifest (``dataset.update_manifest``), and process 0 writes
+    the pictures once every process is done.
+
     When the last shard is written the manifest is marked complete and the sweep pictures
     (slippage over (K1, K2), slippage by primitive and height) go into the folder; with
     ``renders``, also close-ups of a few feet per class (``foothold.trial_renders``) into
@@ -351,7 +350,11 @@ def collect_primitives(
         raise SweepConfigError(f"config must be a SweepConfig or a preset name, got {type(config).__name__}")
     if max_shards is not None:
         bounds.check_int(max_shards, "max_shards", error=SweepConfigError, low=0)
-    deterministic_xla = request_deterministic_xla()  # before resolve_backend starts JAX
+    if shard_trials != "auto":
+        config = dataclasses.replace(config, shard_trials=shard_trials)  # checked by SweepConfig
+    group = processes or devices.ProcessGroup()
+    deterministic_xla = request_deterministic_xla()  # before JAX starts (resolve_backend, the group)
+    group.initialize()
     config = resolve_backend(config, backend)
     if renders:  # before the sweep, not after it
         if config.trial.backend != "c":
@@ -360,48 +363,38 @@ def collect_primitives(
         from foothold import render
 
         render.check_gl()
+    if shard_trials == "auto":
+        config = resolve_shard_trials(config, runs.check_out_folder(out), resume=resume)
     plan = plan_sweep(config)  # host-side, before any compilation
-    out = runs.prepare_run(out, config, kind="sweep", resume=resume, refuse_rerun=True,
-                           check=_resumable(config))
-    run_batch = run_batch or trials.run_trials
 
-    # From here on the folder's lock is held (runs.locked_stage): the manifest is this run's.
-    manifest = _new_manifest(config, json.loads((out / "meta.json").read_text()))
-    manifest["xla_gpu_deterministic_ops"] = deterministic_xla
-    if resume and (out / dataset.MANIFEST_NAME).exists():
-        old = dataset.read_manifest(out)
-        manifest["shards"] = _kept_records(out, old, config)
-        kept = {r["name"] for r in manifest["shards"]}
-        old_timing = old.get("timing") if isinstance(old.get("timing"), dict) else {}
-        manifest["timing"] = {k: v for k, v in old_timing.items() if k in kept}
-    dataset.write_manifest(out, _with_counts(config, manifest))
+    # From here on the folder's lock is held (runs.locked_stage), shared with the group if any
+    out = sweep_folder.open_folder(out, config, group, resume=resume, deterministic_xla=deterministic_xla)
+    manifest = dataset.update_manifest(out, sweep_folder.with_process(group, sweep_folder.physics_mesh(config)))
     done = {int(r["index"]) for r in manifest["shards"]}
-    todo = [i for i in range(config.n_shards) if i not in done]
+    todo = [i for i in range(config.n_shards) if i not in done and group.owns(i)]
     if max_shards is not None:
         todo = todo[:max_shards]
 
     from tqdm.auto import tqdm
 
-    already = sum(int(r["n_valid"]) for r in manifest["shards"])
-    grid = terrain.primitive_grid()
+    start = _starter(run_batch)
     nonfinite_code = str(STATUS["nonfinite"])
-    with tqdm(total=config.n_trials, initial=already, unit="trial", desc="primitive sweep",
+    with tqdm(total=config.n_trials, initial=manifest["counts"]["trials"], unit="trial", desc="primitive sweep",
               disable=not progress, dynamic_ncols=True) as bar:
-        for index in todo:
-            rows, valid = shard_rows(config.n_trials, config.shard_trials, index)
-            variants = [grid[v] for v in plan.variant[rows]]
-            batch = trials.primitive_batch(variants, plan.offset[rows], plan.direction[rows])
-            tic = time.perf_counter()
-            result = run_batch(batch, config.trial)
-            seconds = time.perf_counter() - tic
-            record = dataset.write_shard(out, index, shard_arrays(plan, rows, valid, batch, result))
-            timing = {"seconds": round(seconds, 3), "trials": config.shard_trials,
-                      "env_steps": int(result.steps_simulated)}
-            manifest = dataset.update_manifest(out, _with_shard(config, record, timing))
-            bar.update(record.n_valid)
-            bar.set_postfix(shard=f"{len(manifest['shards'])}/{config.n_shards}",
-                            nonfinite=manifest["counts"]["status"].get(nonfinite_code, 0))
+        running = None
+        for index in [*todo, None]:  # start shard k + 1, then finish shard k
+            started = None if index is None else _start_shard(index, plan, config, start)
+            if running is not None:
+                record, manifest = _finish_shard(out, running, plan, config, group)
+                bar.update(record.n_valid)
+                bar.set_postfix(shard=f"{len(manifest['shards'])}/{config.n_shards}",
+                                nonfinite=manifest["counts"]["status"].get(nonfinite_code, 0))
+            running = started
 
+    group.barrier("foothold-sweep-done")
+    if group.process_id != 0:
+        return out
+    manifest = dataset.read_manifest(out)
     if manifest["complete"] and figures:
         write_figures(out)
     if manifest["complete"] and renders:

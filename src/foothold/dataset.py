@@ -287,20 +287,53 @@ def feature_surface(run_dir: str | os.PathLike) -> dict[str, Any]:
     return where
 
 
+# How long a reader waits for a manifest as new as the last write (runs.update_lock) to show:
+# a network file system may serve a cached copy for a few seconds after another host's rename
+STALE_MANIFEST_WAIT_S = 30.0
+
+
 def write_manifest(run_dir: str | os.PathLike, manifest: Mapping[str, Any]) -> None:
-    runs.atomic_write_json(Path(run_dir) / MANIFEST_NAME, dict(manifest))
+    """Writes ``manifest.json`` atomically as the folder's next revision (``revision``), inside
+    ``runs.update_lock``."""
+    with runs.update_lock(run_dir) as revision:
+        _write_revision(run_dir, dict(manifest), revision)
+
+
+def _write_revision(run_dir, manifest: dict[str, Any], revision: runs.Revision) -> dict[str, Any]:
+    manifest["revision"] = revision.current + 1
+    runs.atomic_write_json(Path(run_dir) / MANIFEST_NAME, manifest)
+    revision.commit(manifest["revision"])
+    return manifest
 
 
 def update_manifest(run_dir: str | os.PathLike,
                     change: Callable[[dict[str, Any]], dict[str, Any]]) -> dict[str, Any]:
     """Read-modify-write of ``manifest.json``: reads it from disk, applies ``change`` and writes
-    the result atomically, all under the run folder's lock, which this process must hold (a
-    manifest is never rewritten from a stale copy of another writer)."""
+    the result atomically as the next revision, all inside ``runs.update_lock`` and under the
+    run folder's lock, which this process must hold (alone, or shared by the processes of one
+    multi-process run): a manifest is never rewritten from a stale copy of another writer. A
+    manifest older than the last recorded revision (a file system's cached copy) is read again
+    until the new one shows, for at most :data:`STALE_MANIFEST_WAIT_S`."""
+    import time
+
     if not runs.RunLock.holds(run_dir):
         raise runs.RunError(f"{run_dir}: the manifest may only change under the run folder's lock")
-    manifest = change(read_manifest(run_dir))
-    write_manifest(run_dir, manifest)
-    return manifest
+    with runs.update_lock(run_dir) as revision:
+        deadline = time.monotonic() + STALE_MANIFEST_WAIT_S
+        manifest = read_manifest(run_dir)
+        while _revision_of(manifest) < revision.current:
+            if time.monotonic() > deadline:
+                raise DatasetError(f"{run_dir}: {MANIFEST_NAME} still reads revision {_revision_of(manifest)} "
+                                   f"{STALE_MANIFEST_WAIT_S:.0f} s after revision {revision.current} was written; "
+                                   f"is the folder on a file system that caches files across hosts?")
+            time.sleep(0.1)
+            manifest = read_manifest(run_dir)
+        return _write_revision(run_dir, change(manifest), revision)
+
+
+def _revision_of(manifest: Mapping[str, Any]) -> int:
+    value = manifest.get("revision", 0)
+    return value if isinstance(value, int) and not isinstance(value, bool) else 0
 
 
 def read_manifest(run_dir: str | os.PathLike) -> dict[str, Any]:

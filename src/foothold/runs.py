@@ -18,6 +18,7 @@ stale lock, taken over atomically by the flock itself and noted in ``meta.json``
 from __future__ import annotations
 
 import atexit
+import contextlib
 import contextvars
 import dataclasses
 import datetime as _dt
@@ -217,7 +218,14 @@ _Stage = TypeVar("_Stage", bound=Callable[..., Any])
 
 
 class RunLock:
-    """An exclusive ``fcntl.flock`` on ``<folder>/.lock`` (see the module docstring).
+    """An ``fcntl.flock`` on ``<folder>/.lock`` (see the module docstring).
+
+    Exclusive for a run of one process. The processes of one multi-process run (a group,
+    named by a ``group`` token their process 0 draws) share it instead: process 0 takes it
+    exclusively, prepares the folder, writes its record with the token and turns its lock
+    shared (:meth:`share`); every other process of the group then takes it shared
+    (``member=True``) and checks the token in the record. Any other writer (exclusive) is
+    refused while one member lives; a process of another group finds another token.
 
     Re-entrant within a process: a folder locked already by this process is counted, not locked
     again (a flock conflicts even with its own process through a second descriptor). ``stale``
@@ -227,12 +235,14 @@ class RunLock:
     _held: dict[str, "RunLock"] = {}
     _guard = threading.Lock()
 
-    def __init__(self, folder: Path, fd: int, stale: dict[str, Any] | None):
-        self.folder, self._fd, self.stale, self._count = folder, fd, stale, 1
+    def __init__(self, folder: Path, fd: int, stale: dict[str, Any] | None, member: bool = False):
+        self.folder, self._fd, self.stale, self._count, self.member = folder, fd, stale, 1, member
 
     @classmethod
-    def acquire(cls, folder: str | os.PathLike) -> "RunLock":
-        """Locks ``folder`` (which must exist) or raises :class:`RunLockedError` at once."""
+    def acquire(cls, folder: str | os.PathLike, *, group: str | None = None, member: bool = False) -> "RunLock":
+        """Locks ``folder`` (which must exist) or raises :class:`RunLockedError` at once:
+        exclusively, recording ``group`` if given; or, with ``member``, shared with the other
+        processes of ``group``, whose process 0 holds it already."""
         folder = Path(folder)
         key = os.path.realpath(folder)
         with cls._guard:
@@ -245,24 +255,42 @@ class RunLock:
             except OSError as exc:
                 raise RunError(f"cannot lock {folder}: {exc.strerror}") from exc
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, (fcntl.LOCK_SH if member else fcntl.LOCK_EX) | fcntl.LOCK_NB)
             except BlockingIOError:
-                holder = _read_record(fd)
+                holder = _holder_record(fd)
                 os.close(fd)
                 raise RunLockedError(folder, holder) from None
             except OSError as exc:  # a file system without locks: refuse rather than race
                 os.close(fd)
                 raise RunError(f"cannot lock {folder} ({exc.strerror}); use a local folder") from exc
+            if member:
+                holder = _read_record(fd)
+                if group is None or holder.get("group") != group:  # not our process 0's folder
+                    os.close(fd)
+                    raise RunLockedError(folder, holder or None)
+                lock = cls._held[key] = cls(folder, fd, None, member=True)
+                return lock
             stale = _read_record(fd) or None  # a record left by a holder that never released
             record = {"pid": os.getpid(), "host": platform.node(),
                       "since": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+            if group is not None:
+                record["group"] = group
             os.ftruncate(fd, 0)
             os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
             lock = cls._held[key] = cls(folder, fd, stale)
             return lock
 
+    def share(self) -> None:
+        """Turns this exclusive lock shared, for the other processes of its group to join.
+        Linux converts a flock by dropping it and taking the new one; a writer that took the
+        folder in between makes this raise :class:`RunLockedError` instead of sharing with it."""
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunLockedError(self.folder, _read_record(self._fd)) from None
+
     def release(self) -> None:
-        """Drops one hold; the last one empties the record and unlocks."""
+        """Drops one hold; the last one unlocks (and, unless a group member, empties the record)."""
         with self._guard:
             self._count -= 1
             if self._count > 0 or self._fd < 0:
@@ -270,14 +298,37 @@ class RunLock:
             del self._held[os.path.realpath(self.folder)]
             fd, self._fd = self._fd, -1
             try:
-                os.ftruncate(fd, 0)  # empty: released cleanly, not stale
+                if not self.member:
+                    os.ftruncate(fd, 0)  # empty: released cleanly, not stale
             finally:
                 os.close(fd)  # closing drops the flock
+
+    @classmethod
+    def of(cls, folder: str | os.PathLike) -> "RunLock":
+        """The lock this process holds on ``folder`` (:class:`RunError` if none)."""
+        try:
+            return cls._held[os.path.realpath(folder)]
+        except KeyError:
+            raise RunError(f"{folder}: this process holds no lock on it") from None
 
     @classmethod
     def holds(cls, folder: str | os.PathLike) -> bool:
         """Whether this process holds ``folder``'s lock."""
         return os.path.realpath(folder) in cls._held
+
+
+def _holder_record(fd: int, wait_s: float = 1.0) -> dict[str, Any]:
+    """The record of the live process that holds the lock on ``fd``: a holder writes it just
+    after its flock succeeds, so an empty record is read again for up to ``wait_s`` (two runs
+    started together otherwise saw the winner's lock before its pid)."""
+    import time
+
+    deadline = time.monotonic() + wait_s
+    record = _read_record(fd)
+    while not record and time.monotonic() < deadline:
+        time.sleep(0.01)
+        record = _read_record(fd)
+    return record
 
 
 def _read_record(fd: int) -> dict[str, Any]:
@@ -311,9 +362,10 @@ def locked_stage(fn: _Stage) -> _Stage:
     return wrapper  # type: ignore[return-value]
 
 
-def lock_run_folder(out: str | os.PathLike) -> RunLock:
-    """Takes ``out``'s lock for the current stage (outside any stage: until the process exits)."""
-    lock = RunLock.acquire(out)
+def lock_run_folder(out: str | os.PathLike, *, group: str | None = None, member: bool = False) -> RunLock:
+    """Takes ``out``'s lock for the current stage (outside any stage: until the process exits);
+    ``group`` and ``member`` as in :meth:`RunLock.acquire`."""
+    lock = RunLock.acquire(out, group=group, member=member)
     taken = _stage_locks.get()
     if taken is None:
         atexit.register(lock.release)
@@ -323,14 +375,17 @@ def lock_run_folder(out: str | os.PathLike) -> RunLock:
 
 
 def prepare_run(out: str | os.PathLike, config: Any, *, kind: str, resume: bool = False,
-                refuse_rerun: bool = False, check: Callable[[Path], None] | None = None) -> Path:
+                refuse_rerun: bool = False, check: Callable[[Path], None] | None = None,
+                group: str | None = None) -> Path:
     """Locks (see :func:`locked_stage`), creates or, with ``resume``, reopens a run folder and
     records config and metadata.
 
     A folder that already holds a run of another config is refused, so a rerun never mixes
     results of different settings. ``check(out)`` runs under the lock before anything is
     written (a stage's own checks of what the folder holds); a refused call leaves the folder's
-    files as they were. ``kind`` names the stage ("terrain", "sweep", "fit", ...).
+    files as they were. ``kind`` names the stage ("terrain", "sweep", "fit", ...); ``group`` is
+    the token of a multi-process run whose process 0 this is (:meth:`RunLock.acquire`,
+    :func:`join_run`).
     """
     out = check_out_folder(out)
     cfg = {"kind": kind, "config": to_jsonable(config), "config_hash": config_hash(config)}
@@ -338,7 +393,7 @@ def prepare_run(out: str | os.PathLike, config: Any, *, kind: str, resume: bool 
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise RunError(f"cannot make run folder {out}: {exc.strerror}") from exc
-    lock = lock_run_folder(out)
+    lock = lock_run_folder(out, group=group)
     meta_path = out / "meta.json"
     try:  # every check before the first write
         _check_rerun(out, cfg, kind=kind, resume=resume, refuse_rerun=refuse_rerun)
@@ -358,6 +413,68 @@ def prepare_run(out: str | os.PathLike, config: Any, *, kind: str, resume: bool 
     atomic_write_json(out / "config.json", cfg)
     atomic_write_json(meta_path, meta)
     return out
+
+
+def join_run(out: str | os.PathLike, config: Any, *, kind: str, group: str) -> Path:
+    """Joins the run folder that process 0 of multi-process run ``group`` prepared
+    (:func:`prepare_run` with ``group``, then :meth:`RunLock.share`): takes the folder's lock
+    shared, as a member of the group, for the current stage, and checks that the folder holds
+    this ``config`` of this ``kind``. Writes nothing."""
+    out = Path(out)
+    lock = lock_run_folder(out, group=group, member=True)
+    try:
+        cfg = _read_json(out / "config.json")
+        if cfg.get("config_hash") != config_hash(config) or cfg.get("kind") != kind:
+            raise RunError(f"{out} holds a {cfg.get('kind')!r} run of config {cfg.get('config_hash')}, this "
+                           f"process has a {kind!r} run of {config_hash(config)}; start every process of a "
+                           f"group with the same command")
+    except BaseException:
+        _release_now(lock)
+        raise
+    return out
+
+
+# Serialises the read-modify-write of a folder's shared files (a sweep's manifest) among the
+# processes that hold the folder; its content is the revision of the last write.
+UPDATE_LOCK_NAME = ".update.lock"
+
+
+class Revision:
+    """The revision counter of :func:`update_lock`: ``current`` is the last one written."""
+
+    def __init__(self, fd: int):
+        self._fd = fd
+        text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+        self.current = int(text) if text.isdigit() else 0
+
+    def commit(self, revision: int) -> None:
+        """Records ``revision`` as the last one written (after the file itself was replaced)."""
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{int(revision)}\n".encode(), 0)
+        os.fsync(self._fd)
+        self.current = int(revision)
+
+
+@contextlib.contextmanager
+def update_lock(folder: str | os.PathLike):
+    """Holds ``<folder>/.update.lock`` exclusively (waiting for it: others hold it for one
+    read-modify-write only) and yields its :class:`Revision`. Every process of a run folder,
+    alone or in a group, changes the folder's manifest only inside it, so no update is lost; the
+    revision lets a reader see that it read a manifest older than the last write (a network
+    file system's cached copy) instead of building on it."""
+    path = Path(folder) / UPDATE_LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        raise RunError(f"cannot lock {path}: {exc.strerror}") from exc
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as exc:
+            raise RunError(f"cannot lock {path} ({exc.strerror}); use a local folder") from exc
+        yield Revision(fd)
+    finally:
+        os.close(fd)
 
 
 def _check_rerun(out: Path, cfg: dict[str, Any], *, kind: str, resume: bool, refuse_rerun: bool) -> None:
