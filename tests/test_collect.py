@@ -534,3 +534,45 @@ def test_cli_names_a_bad_process_flag(tmp_path, capsys):
         err = capsys.readouterr().err
         assert flag in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "x").exists()
+
+
+def test_shard_size_from_device_memory():
+    """As few equal shards as the devices hold, at least two (the host plans one while the
+    devices run the other), a multiple of the device count, never more than memory allows."""
+    size = collect.shard_trials_for_memory
+    assert size(35_840, 1, 130_000) == 17_920  # memory is no limit: two shards
+    assert size(35_840, 1, 10_000) == 8_960  # four shards of what memory holds
+    assert size(35_840, 3, 5_000) == 11_949  # three shards, a multiple of three devices
+    assert size(5_600, 8, 100_000) == 2_800
+    assert size(32, 2, 100) == 16
+    assert size(1, 1, 5) == 1
+    assert size(10, 1, 3) == 3  # 4 shards of at most 3
+    for n_trials, n_devices, per_device in ((35_840, 2, 4321), (5_600, 3, 700), (33, 4, 5)):
+        got = size(n_trials, n_devices, per_device)
+        assert got % n_devices == 0 and got <= n_devices * per_device
+        assert -(-n_trials // got) >= min(collect.PIPELINE_SHARDS, n_trials)
+    for bad in (dict(n_trials=0), dict(n_devices=0), dict(worlds_per_device=0)):
+        args = dict(n_trials=10, n_devices=1, worlds_per_device=5) | bad
+        with pytest.raises(collect.SweepConfigError, match=next(iter(bad))):
+            size(**args)
+
+
+def test_shard_size_resolution(monkeypatch, tmp_path):
+    """'auto': the preset's size where the devices report no memory (XLA:CPU, MuJoCo C), the
+    memory's on devices that do; a resumed folder keeps its size."""
+    from foothold import devices
+
+    gpu = collect.resolve_backend(collect.PRESETS["gpu"], "mjx")
+    assert collect.resolve_shard_trials(collect.resolve_backend(collect.PRESETS["paper"], "c")).shard_trials == 1400
+    assert collect.resolve_shard_trials(gpu) == gpu  # XLA:CPU reports no free memory
+    monkeypatch.setattr(devices, "free_bytes", lambda device: 8 * 2**30)
+    per_world = sim.mjx_world_bytes(trials.world_model(gpu.trial), 950)
+    expected = collect.shard_trials_for_memory(gpu.n_trials, 1, devices.batch_for_memory(8 * 2**30, per_world))
+    assert collect.resolve_shard_trials(gpu).shard_trials == expected != gpu.shard_trials
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    runs.atomic_write_json(folder / "config.json", {"kind": "sweep", "config": runs.to_jsonable(
+        dataclasses.replace(gpu, shard_trials=4096))})
+    assert collect.resolve_shard_trials(gpu, folder, resume=True).shard_trials == 4096
+    assert collect.resolve_shard_trials(gpu, folder, resume=False).shard_trials == expected
+    assert collect.resolve_shard_trials(dataclasses.replace(gpu, seed=3), folder, resume=True).shard_trials == expected

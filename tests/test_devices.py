@@ -149,3 +149,75 @@ def test_mjx_rollout_on_two_host_devices_matches_one_byte_for_byte(tmp_path):
     for name in one.files:
         assert one[name].tobytes() == two[name].tobytes(), name
     assert np.isfinite(one["feet"]).all()
+
+
+# A 9-trial MJX-JAX sweep in shards of 4 (TINY of test_collect), two worlds per device, on however
+# many host devices XLA_FLAGS gives; prints each shard's sha256 and how often each jitted program
+# of the sweep compiled.
+_SWEEP = """
+import dataclasses, hashlib, json, sys
+import jax
+from foothold import collect, devices, sim, trials
+devices.use_compilation_cache(min_compile_s=1.0)
+sim.MJX_CPU_CHUNK["surface"] = 2
+TINY = collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
+                           trial=dataclasses.replace(trials.TrialConfig(), backend="mjx"))
+out = collect.collect_primitives(TINY, sys.argv[1], progress=False, figures=False)
+compiles = {"rollout": [run._cache_size() for run, _ in sim._RUNNERS.values()],
+            "plan": trials._joint_targets._cache_size()}
+print(json.dumps({"devices": len(jax.local_devices()), "compiles": compiles,
+                  "mesh": json.load(open(out / "manifest.json"))["mesh"],
+                  "shards": {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.glob("shard_*"))}}))
+"""
+
+
+@pytest.mark.slow
+def test_mjx_sweep_on_two_host_devices_gives_the_shards_of_one_and_compiles_once(tmp_path):
+    import json
+
+    runs = {}
+    for n in (1, 2):
+        run = subprocess.run([sys.executable, "-c", _SWEEP, str(tmp_path / f"sweep_{n}")], capture_output=True,
+                             text=True, env=_host_devices_env(n), timeout=1200)
+        assert run.returncode == 0, run.stderr[-3000:]
+        runs[n] = json.loads(run.stdout.strip().splitlines()[-1])
+    assert runs[1]["devices"] == 1 and runs[2]["devices"] == 2
+    assert runs[2]["mesh"]["n_devices"] == 2 and runs[2]["mesh"]["device_kinds"] == [devices.device_kind(None)] * 2
+    assert len(runs[1]["shards"]) == 3 and runs[1]["shards"] == runs[2]["shards"]
+    for n in (1, 2):  # one compile per shape: the rollout once for all three shards, the plan once
+        assert runs[n]["compiles"] == {"rollout": [1], "plan": 1}, runs[n]
+
+
+_WALK = """
+import sys
+import numpy as np
+from foothold import devices, gait, walk, walk_sim
+from foothold.terrain import Terrain
+devices.use_compilation_cache(min_compile_s=1.0)
+n = int(round(1.0 / 0.005)) + 1
+z = (0.004 * np.random.default_rng(0).random((n, n))).astype(np.float32)
+terrain = walk.prepare_terrain(Terrain(z=z, cell=0.005, origin=(-0.5, -0.5)))
+config = walk.WalkConfig(steps=3, path="straight", backend="mjx")
+cmds = gait.commands(config.path, config.steps, config.gait)
+starts = np.array([[-0.2, 0.0, 0.0], [-0.2, 0.01, 0.0], [-0.2, -0.01, 0.0]])
+batch = walk_sim.Batch(terrains=(terrain,) * 3, choices=np.array([0, 1, 1]), starts=starts,
+                       commands=np.repeat(cmds[None], 3, axis=0))
+w = walk_sim.run(batch, config, (), progress=False)
+np.savez(sys.argv[1], **{k: v for k, v in w._asdict().items() if k != "env_steps"})
+"""
+
+
+@pytest.mark.slow
+def test_mjx_walks_on_two_host_devices_agree_with_one(tmp_path):
+    """Three walkers (nominal and random footholds) split over two host devices: the same
+    footholds, trunk poses within WALK_DEVICE_TOLERANCE of one device's."""
+    out = {}
+    for n in (1, 2):
+        out[n] = tmp_path / f"walk_{n}.npz"
+        run = subprocess.run([sys.executable, "-c", _WALK, str(out[n])], capture_output=True, text=True,
+                             env=_host_devices_env(n), timeout=1200)
+        assert run.returncode == 0, run.stderr[-3000:]
+    one, two = np.load(out[1]), np.load(out[2])
+    for name in ("cell", "found", "features", "finite"):
+        np.testing.assert_array_equal(one[name], two[name], err_msg=name)
+    np.testing.assert_allclose(one["qpos"][..., :3], two["qpos"][..., :3], atol=WALK_DEVICE_TOLERANCE, rtol=0)
