@@ -175,15 +175,16 @@ def grid_gram(F, weight, weighted_r):
     (G (*batch, n, n), h (*batch, n), ok (*batch,)).
     """
     L, n, batch = F.shape[1], F.shape[-1], F.shape[2:-1]
-    # Pairs p <= q as row slices of the gene axis: a gather here ran 5x slower on XLA:CPU (it
-    # puts the pair axis major). Row 0 comes first: the pairs (0, q) are the columns of V.
+    # Pairs p <= q as row slices of the gene axis: a gather here ran several times slower on
+    # XLA:CPU (it puts the pair axis major; docs/design/learning.md, "Fitness on the grid").
+    # Row 0 comes first: the pairs (0, q) are the columns of V.
     A = jnp.concatenate([F[..., p:p + 1] * F[..., p:] for p in range(n)], axis=-1)
     first, second = np.triu_indices(n)  # the same order
     to_full = np.zeros((len(first), n * n), F.dtype)  # 0/1: pair k -> entries (p, q) and (q, p)
     to_full[np.arange(len(first)), first * n + second] = to_full[np.arange(len(first)), second * n + first] = 1
 
     def sum_feature_one(M, F1):  # sum_l F1[l] M[l] over the L levels of feature 1, unrolled:
-        total = F1[0] * M[0]  # XLA:CPU sums over a leading axis several times slower
+        total = F1[0] * M[0]  # XLA:CPU sums over a leading axis several times slower (same note)
         for level in range(1, L):
             total = total + F1[level] * M[level]
         return total

@@ -288,7 +288,7 @@ class SceneRenderer:
         self._colour_terrain(hfield)
         # The GL context holds its own copies of height fields and textures. mujoco.Renderer
         # has no public upload; where its context is reachable, upload the two into it (ms),
-        # else a new context is made at the next render (0.3-0.6 s on a software renderer).
+        # else a new context is made at the next render (far slower on a software renderer).
         gl, context = (getattr(self._renderer, name, None) for name in ("_gl_context", "_mjr_context"))
         if context is None:
             self._release()
