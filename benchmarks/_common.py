@@ -1,32 +1,22 @@
 """Helpers shared by the benchmark scripts (tested in tests/test_benchmarks_common.py).
 
-Primitive trial batches (``make_batch``, ``sweep_sample``), the device name in result file names,
-``--set NAME=VALUE,...`` trial-config overrides, and the terrain class of a foot sample. The
-scripts run from a checkout without installing the package: each puts ``src`` on ``sys.path``
-before importing this module, which sits beside them.
+Primitive trial batches (``make_batch``, ``sweep_sample``), the device name of a backend,
+``--set NAME=VALUE,...`` trial-config overrides (``foothold.bench.parse_overrides``), and the
+terrain class of a foot sample. The scripts run from a checkout without installing the package:
+each puts ``src`` on ``sys.path`` before importing this module, which sits beside them.
 """
 
 from __future__ import annotations
 
-import argparse
-import os
-import platform
-
 import numpy as np
 
-from foothold import robot, trials
+from foothold import bench, bench_stages, devices, robot, trials
 from foothold.terrain import primitive_grid
 
 
-def make_batch(n: int, seed: int = 0) -> trials.TrialBatch:
-    """``n`` trials over the primitive grid in order (cycled), seeded offsets within +-2 cm and
-    directions in 45 deg steps: the batch the throughput benchmarks time."""
-    rng = np.random.default_rng(seed)
-    grid = primitive_grid()
-    variants = [grid[i % len(grid)] for i in range(n)]
-    angle = np.radians(45.0 * rng.integers(0, 8, n))
-    return trials.primitive_batch(variants, rng.uniform(-0.02, 0.02, (n, 6, 2)),
-                                  np.stack([np.cos(angle), np.sin(angle)], axis=1))
+# ``n`` trials over the primitive grid in order (cycled), seeded offsets within +-2 cm and
+# directions in 45 deg steps: the batch the throughput benchmarks time (foothold bench's own)
+make_batch = bench_stages.trial_batch
 
 
 def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
@@ -42,41 +32,18 @@ def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
 
 
 def device_name(backend: str) -> str:
-    """What a result file name says about the machine: the CPU for MuJoCo C, JAX's device else."""
+    """The device kind a backend's records name (``foothold.devices.device_kind``): the host
+    CPU for MuJoCo C, JAX's first device else."""
     if backend == "c":
-        return f"cpu-{platform.machine()}-{os.cpu_count()}cores"
+        return devices.device_kind(None)
     import jax
 
-    d = jax.devices()[0]
-    return f"{d.platform}-{getattr(d, 'device_kind', '')}"
+    return devices.device_kind(jax.local_devices()[0])
 
 
-def parse_overrides(text: str) -> dict:
-    """'name=value,name=value' -> TrialConfig overrides (numbers as int or float), named by the
-    fields of TrialConfig or of its physics SimConfig (``TrialConfig.with_overrides``).
-
-    Raises argparse.ArgumentTypeError, naming the item, for an item that is not NAME=VALUE, a
-    name TrialConfig does not have, or a value it rejects, so a script fails before any work."""
-    out = {}
-    for item in filter(None, text.split(",")):
-        name, eq, value = item.partition("=")
-        if not (name and eq and value):
-            raise argparse.ArgumentTypeError(f"override {item!r} is not NAME=VALUE")
-        try:
-            out[name] = float(value) if any(ch in value for ch in ".e") else int(value)
-        except ValueError:
-            out[name] = value  # a word, e.g. mjx_collider=surface
-    try:
-        trials.TrialConfig().with_overrides(**out)
-    except ValueError as err:  # unknown names (TrialError), TrialConfig's and SimConfig's checks
-        raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
-    return out
-
-
-def override_text(text: str) -> str:
-    """argparse type of a --set/--variant string: checked by parse_overrides, kept as text."""
-    parse_overrides(text)
-    return text
+# --set NAME=VALUE,... of the trial scripts: foothold.bench's own parser (shared with the command)
+parse_overrides = bench.parse_overrides
+override_text = bench.override_text
 
 
 # A cell whose 8 neighbours stand on average more than half a foot radius above it

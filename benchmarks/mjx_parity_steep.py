@@ -63,7 +63,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variant", action="append", default=[], type=override_text,
                         help="TrialConfig overrides, e.g. lower_s=0.25 (repeatable; the defaults always run)")
-    parser.add_argument("--out", default="benchmarks/results/mjx_parity_steep.json")
+    parser.add_argument("--out", default="benchmarks/acceptance/mjx_parity_steep.json")
     args = parser.parse_args(argv)
     batch = hard_sample()
     rows = [compare(batch, parse_overrides(v)) for v in ["", *args.variant]]

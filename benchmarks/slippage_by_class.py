@@ -6,7 +6,7 @@ Classes come from each sample's foothold features, as in benchmarks/trial_accept
 
     PYTHONPATH=src python benchmarks/slippage_by_class.py --data runs/paper_c
 
-Writes benchmarks/results/slippage_by_class_<run name>.json.
+Writes benchmarks/acceptance/slippage_by_class_<run name>.json.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
               "metadata": run_metadata()}
     p90 = {c: v["p90"] for c, v in report["by_class"].items()}
     report["p90_order_holds"] = bool(min(p90["peak/edge"], p90["slope away"]) > max(p90["hole"], p90["flat"]))
-    out = args.out or Path(__file__).resolve().parent / "results" / f"slippage_by_class_{Path(args.data).name}.json"
+    out = args.out or Path(__file__).resolve().parent / "acceptance" / f"slippage_by_class_{Path(args.data).name}.json"
     atomic_write_json(out, report)
     print(json.dumps({k: v for k, v in report.items() if k != "metadata"}, indent=1))
     print(f"wrote {out}")

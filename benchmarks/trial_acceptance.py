@@ -42,7 +42,7 @@ def main(argv=None):
     parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=override_text,
                         help="TrialConfig overrides for both engines, e.g. mjx_contacts=2 "
                              "(mjx_* fields change only MJX)")
-    parser.add_argument("--out", default="benchmarks/results/trial_acceptance.json")
+    parser.add_argument("--out", default="benchmarks/acceptance/trial_acceptance.json")
     args = parser.parse_args(argv)
     config = trials.TrialConfig(backend="c")
     if args.friction is not None:

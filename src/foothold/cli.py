@@ -557,6 +557,64 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- bench (benchmark records and the tables made from them) ---------------------------------
+
+# foothold.bench_stages.STAGES and DEFAULT_STAGES, spelled out so --help imports nothing (tested)
+BENCH_STAGES = ("features", "trials_c", "trials_mjx", "sweep", "evolve", "scorer", "walk", "step_parts")
+BENCH_DEFAULT_STAGES = ("features", "trials_c", "trials_mjx", "sweep", "evolve", "scorer", "walk")
+
+
+@_group
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "bench", help="time the stages; records into benchmarks/results/<device>.json; the docs' tables",
+        description="Runs the stage benchmarks (peers side by side, compile time apart from run time) and "
+                    "appends one record each to OUT_DIR/<device-kind>.json; prints their table. With "
+                    "--table: no benchmarks, rewrites the generated tables of README.md and "
+                    "docs/design/physics.md from the record files.")
+    parser.add_argument("--quick", action="store_true", help="minutes on a 2-core CPU (CI)")
+    parser.add_argument("--stage", nargs="+", choices=BENCH_STAGES, default=None, metavar="STAGE",
+                        help=f"stages to run, of {', '.join(BENCH_STAGES)} (default: all but step_parts)")
+    parser.add_argument("--out-dir", default=None, help="record folder (default: the checkout's benchmarks/results)")
+    parser.add_argument("--batch", type=int, default=None, help="worlds per call of the trial stages")
+    parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=_override_text, dest="overrides",
+                        help="TrialConfig overrides for the trial stages, e.g. iterations=5 (in the records)")
+    parser.add_argument("--physics-only", action="store_true", help="trial stages: the physics alone")
+    parser.add_argument("--repeats", type=int, default=None, help="timed calls per measure (default: per stage)")
+    parser.add_argument("--compile-cache", action="store_true",
+                        help="keep JAX's persistent compilation cache (compile_s then times cache loads)")
+    parser.add_argument("--table", action="store_true", help="only rewrite the docs' tables from the records")
+    _leaf(parser, _cmd_bench)
+
+
+def _override_text(text: str) -> str:
+    from foothold import bench
+
+    return bench.override_text(text)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import os
+
+    if not (args.compile_cache or args.table):  # compile_s times compiles, not cache loads
+        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+        os.environ.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
+    from foothold import bench
+
+    out_dir = args.out_dir or bench.RESULTS
+    if args.table:
+        for path in bench.write_docs(out_dir):
+            print(path)
+        print(bench.block_text("summary", bench.all_records(out_dir)))
+        return 0
+    options = bench.BenchOptions(quick=args.quick, batch=args.batch, overrides=bench.parse_overrides(args.overrides),
+                                 physics_only=args.physics_only, repeats=args.repeats)
+    records = bench.run(args.stage or BENCH_DEFAULT_STAGES, options, out_dir)
+    print(bench.table(bench.latest(records, with_overrides=True), [r["name"] for r in records], overrides_column=True))
+    print(f"records appended to {out_dir}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="foothold",

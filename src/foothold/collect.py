@@ -87,11 +87,12 @@ _EIGHT_DIRECTIONS = tuple(45.0 * i for i in range(8))
 PRESETS: dict[str, SweepConfig] = {
     # CI: 16 variants x 2 directions x 1 = 32 trials in 2 shards of 16 (one batch shape).
     "quick": SweepConfig(n_variants=16, directions_deg=(0.0, 180.0), repeats=1, shard_trials=16),
-    # Paper scale: 280 x 4 x 5 = 5,600 trials = 33,600 foot samples in 4 shards of 1,400
-    # (big enough batches for a GPU, about 45 s each with MuJoCo C on 2 cores).
+    # Paper scale: 280 x 4 x 5 = 5,600 trials = 33,600 foot samples in 4 shards of 1,400 on a
+    # CPU (resumable pieces of MuJoCo C work; their time: the README's benchmark table); on a GPU
+    # the shard size comes from device memory (resolve_shard_trials).
     "paper": SweepConfig(shard_trials=1400),
-    # GPU: 280 x 8 x 16 = 35,840 trials = 215,040 samples in 4 batches of 8,960 worlds (MJX on
-    # one H100: 646,000 env-steps/s at batch 8,192 against 494,000 at 4,096).
+    # GPU: 280 x 8 x 16 = 35,840 trials = 215,040 samples; on a GPU the shard size comes from
+    # device memory (larger batches run faster there: docs/design/physics.md §6), else 8,960.
     "gpu": SweepConfig(directions_deg=_EIGHT_DIRECTIONS, repeats=16, shard_trials=8960),
 }
 
