@@ -294,12 +294,13 @@ def run(stages: Sequence[str], options, out_dir: str | os.PathLike = RESULTS, *,
         raise BenchError(f"unknown stage(s) {unknown}; choose from {sorted(bench_stages.STAGES)}")
     runs.check_out_folder(out_dir)
     cache = devices.compilation_cache_in_use()
+    meta = runs.run_metadata()  # once: the record files written below make a checkout dirty
     records = []
     for stage in stages:
-        tic = _dt.datetime.now()
+        tic = _dt.datetime.now(_dt.timezone.utc)
         rows = bench_stages.STAGES[stage](options)
-        made = records_of(rows, cache=cache)
+        made = records_of(rows, meta={**meta, "started": tic.isoformat(timespec="seconds")}, cache=cache)
         append_records(out_dir, made)
         records += made
-        progress(f"{stage}: {len(made)} records in {(_dt.datetime.now() - tic).total_seconds():.1f} s")
+        progress(f"{stage}: {len(made)} records in {(_dt.datetime.now(_dt.timezone.utc) - tic).total_seconds():.1f} s")
     return records

@@ -274,6 +274,9 @@ def _sweep_path(trial_config, n: int, options: BenchOptions, kind: str, n_dev: i
 
 # --- a preset sweep end to end ---------------------------------------------------------------
 
+_CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_ENABLE_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+
+
 def sweep(options: BenchOptions) -> list:
     """``foothold collect primitives --preset P`` as a fresh process, twice: with an empty
     compilation cache (what a first run costs), then with the cache it left (a repeated run)."""
@@ -289,7 +292,7 @@ def sweep(options: BenchOptions) -> list:
             walls = {}
             for label in ("cold", "warm_cache"):
                 folder = Path(tmp) / label
-                env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+                env = {k: v for k, v in os.environ.items() if k not in _CACHE_ENV}  # the command's own
                 env[devices.CACHE_ENV] = str(Path(tmp) / "jax-cache")  # empty at first, then warm
                 tic = time.perf_counter()
                 run = subprocess.run([sys.executable, "-m", "foothold", "collect", "primitives", "--preset", name,

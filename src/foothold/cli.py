@@ -594,12 +594,10 @@ def _override_text(text: str) -> str:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    import os
+    from foothold import bench, devices
 
     if not (args.compile_cache or args.table):  # compile_s times compiles, not cache loads
-        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
-        os.environ.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
-    from foothold import bench
+        devices.no_compilation_cache()
 
     out_dir = args.out_dir or bench.RESULTS
     if args.table:

@@ -89,10 +89,24 @@ def use_compilation_cache(min_compile_s: float = CACHE_MIN_COMPILE_S) -> Path | 
     return folder
 
 
+def no_compilation_cache() -> None:
+    """Turns JAX's persistent compilation cache off for this process (before its first
+    compile), wherever it was turned on: what a benchmark of compile times needs."""
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    os.environ.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
+    os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+    if "jax" in sys.modules:
+        import jax
+
+        jax.config.update("jax_enable_compilation_cache", False)
+
+
 def compilation_cache_in_use() -> str | None:
     """The folder JAX's persistent cache writes to now, or None."""
     import jax
 
+    if not jax.config.jax_enable_compilation_cache:
+        return None
     return jax.config.jax_compilation_cache_dir or None
 
 
