@@ -122,3 +122,31 @@ def cell_means(
         index=cell_index,
         edges=edges,
     )
+
+
+# A K may lie this many bins (Chebyshev) from the nearest populated bin of the pf grid and still
+# count as seen in learning: P is fitted to the cell means at bin centres, so within one bin of
+# them it interpolates between fitted points; two bins out it extrapolates over a bin it never saw.
+SUPPORT_BINS = 1
+
+
+def bin_distance(shape: tuple[int, ...], occupied: np.ndarray, cap: int = 16) -> np.ndarray:
+    """Per bin of a grid of ``shape``, the Chebyshev distance in bins (capped at ``cap``) to the
+    nearest of the ``occupied`` bins (k, d): where learning saw data, and how far from it."""
+    occupied = np.asarray(occupied, np.int64).reshape(-1, len(shape))
+    distance = np.full(shape, cap, np.int32)
+    reached = np.zeros(shape, bool)
+    reached[tuple(occupied.T)] = True
+    distance[reached] = 0
+    for step in range(1, cap):  # Chebyshev dilation, one ring of bins per step
+        grown = reached.copy()
+        for axis in range(len(shape)):
+            for shift in (1, -1):
+                moved = np.roll(grown, shift, axis=axis)
+                edge = [slice(None)] * len(shape)
+                edge[axis] = 0 if shift == 1 else -1
+                moved[tuple(edge)] = False
+                grown |= moved
+        distance[grown & ~reached] = step
+        reached = grown
+    return distance

@@ -76,6 +76,9 @@ class EvolveConfig:
     max_condition: float = basis.DEFAULT_MAX_CONDITION
     bins: int | tuple[int, ...] = 12  # cell-means grid per feature (paper Fig. 6)
     min_count: int = 3
+    # weight of the slippage P predicts below 0 on the support cells (cells.SUPPORT_BINS of a pf
+    # point) in the fitness and in the choice of m; 0 is the paper's fitness (docs/design/learning.md)
+    negative_weight: float = 10.0
     # the grid spans each feature's [q, 1 - q] sample quantiles (0: the full sample range); the
     # 0.5 % most extreme samples per side stretched the grid over cells holding next to nothing
     bounds_quantile: float = 0.005
@@ -98,6 +101,7 @@ class EvolveConfig:
         check_float(self.holdout, "holdout", error=err, low=0.0, high=1.0)
         if self.holdout == 1.0:
             raise field_error(err, "holdout", "must be below 1: some pf points must train the fit")
+        check_float(self.negative_weight, "negative_weight", error=err, low=0.0, high=1e6)
         check_float(self.bounds_quantile, "bounds_quantile", error=err, low=0.0, high=0.5)
         if self.bounds_quantile == 0.5:
             raise field_error(err, "bounds_quantile", "must be below 0.5: the grid needs a range")
@@ -264,7 +268,8 @@ def _strategy(config: EvolveConfig, n_genes: int, n_features: int):
     import optax
 
     P = config.population
-    fitness = functools.partial(population_fitness, max_condition=config.max_condition)
+    fitness = functools.partial(population_fitness, max_condition=config.max_condition,
+                                negative_weight=config.negative_weight)
 
     if config.strategy == "paper":
         ga = PaperGA(P, n_genes, n_features, tournament=config.tournament, elite=config.elite)
@@ -415,6 +420,12 @@ class CandidateFit(NamedTuple):
     train_mae: float  # mean |P - r| over training pf points
     heldout_mae: float
     aic: float  # n ln(SSE / n) + 2 (m + 1) on the training points
+    negative: float  # mean max(0, -P) over the support cells
+
+    def score(self, config: "EvolveConfig") -> float:
+        """What chooses m: held-out error or AIC, plus the weighted negative slippage."""
+        base = self.heldout_mae if config.selection == "heldout" else self.aic
+        return base + config.negative_weight * self.negative
 
 
 @functools.partial(jax.jit, static_argnames=("max_condition",))
@@ -427,11 +438,13 @@ def _candidate(genes: Genes, data: FitData, n_active: int, config: EvolveConfig)
         e = _errors_jit(Genes(*(jnp.asarray(x) for x in genes)), FitData(*map(jnp.asarray, data)),
                         n_active, config.max_condition)
         train_l1, held_l1, sse = float(e.train_l1), float(e.heldout_l1), float(e.train_sse)
+        negative = float(e.negative)
     n_train, n_held = float(data.train.sum()), float(data.heldout.sum())
     aic = n_train * np.log(max(sse, 1e-300) / n_train) + 2.0 * (n_active + 1)
     genes = Genes(*(np.asarray(x)[:n_active] for x in genes))
     return CandidateFit(n_active, genes, train_l1 / n_train,
-                        held_l1 / n_held if n_held else float("nan"), float(aic))
+                        held_l1 / n_held if n_held else float("nan"), float(aic),
+                        negative / max(float(data.support.sum()), 1.0))
 
 
 def refine(genes: Genes, data: FitData, config: EvolveConfig) -> Genes:
@@ -446,7 +459,8 @@ def refine(genes: Genes, data: FitData, config: EvolveConfig) -> Genes:
     def loss(ab, data):
         g = Genes(kind, ab[0], ab[1])
         e = genome_errors(g, data, n_active, config.max_condition)
-        return e.train_sse / jnp.sum(data.train)
+        return (e.train_sse / jnp.sum(data.train)
+                + config.negative_weight * e.negative / jnp.maximum(jnp.sum(data.support), 1.0))
 
     @jax.jit
     def run(ab, data):
@@ -487,14 +501,13 @@ def fit_pf(
         result = evolve(jax.random.fold_in(key, n_active), data, n_active, config, n_genes=n_max,
                         checkpoint=ckpt, progress=progress)
         candidates.append((_candidate(result.genes, data, n_active, config), result))
-    score = (lambda c: c.heldout_mae) if config.selection == "heldout" else (lambda c: c.aic)
-    chosen, result = min(candidates, key=lambda cr: score(cr[0]))
+    chosen, result = min(candidates, key=lambda cr: cr[0].score(config))
     refined = None
     if config.refine_steps > 0:
         tuned = _candidate(refine(chosen.genes, data, config), data, chosen.n_genes, config)
         refined = {"before": {"train_mae": chosen.train_mae, "heldout_mae": chosen.heldout_mae},
                    "after": {"train_mae": tuned.train_mae, "heldout_mae": tuned.heldout_mae},
-                   "kept": bool(tuned.heldout_mae < chosen.heldout_mae)}
+                   "kept": bool(tuned.score(config) < chosen.score(config))}
         if refined["kept"]:
             chosen = tuned
     # Final coefficients in float64 through the host solver (ridge warning and record there).
@@ -517,7 +530,7 @@ def fit_pf(
         "n_heldout": int(data.heldout.sum()),
         "candidates": [
             {"n_genes": c.n_genes, "train_mae": c.train_mae, "heldout_mae": c.heldout_mae,
-             "aic": c.aic, "ea_fitness": r.fitness, "generations": r.generations}
+             "aic": c.aic, "negative": c.negative, "ea_fitness": r.fitness, "generations": r.generations}
             for c, r in candidates
         ],
         "refinement": refined,

@@ -21,7 +21,7 @@ from foothold.basis import (
     BasisError, FeatureBounds, Genes, grid_factors, grid_gram, grid_values, normalise,
     solve_normal_equations,
 )
-from foothold.cells import PfPoints
+from foothold.cells import SUPPORT_BINS, PfPoints, bin_distance
 
 INVALID_FITNESS = 1e30  # finite, so rank-based fitness shaping stays well defined
 
@@ -29,12 +29,15 @@ INVALID_FITNESS = 1e30  # finite, so rank-based fitness shaping stays well defin
 class FitData(NamedTuple):
     """pf points on the full cell grid (fixed shapes): ``levels[j]`` are the normalised bin
     centres of feature j (padded to a common L); ``r``, ``train``, ``heldout`` are per cell of the
-    L**d grid in C order; cells without a pf point (or padding) have weight 0 in both."""
+    L**d grid in C order; cells without a pf point (or padding) have weight 0 in both.
+    ``support`` marks the cells within one bin of a pf point, where the scorer trusts P
+    (``foothold.cells.SUPPORT_BINS``): P must not predict a negative slippage there."""
 
     levels: np.ndarray  # (d, L) float64
     r: np.ndarray  # (L**d,) mean slippage per cell
     train: np.ndarray  # (L**d,) 0/1
     heldout: np.ndarray  # (L**d,) 0/1
+    support: np.ndarray  # (L**d,) 0/1
 
 
 def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: int,
@@ -63,13 +66,17 @@ def make_fit_data(pf: PfPoints, bounds: FeatureBounds, *, holdout: float, seed: 
               "sqrt_count": np.sqrt(pf.count.astype(np.float64))}[cell_weights]
     weight = weight / weight.mean()
     r[cells], train[cells], heldout[cells] = pf.mean, weight * ~held, weight * held
-    return FitData(levels, r, train, heldout)
+    shape = tuple(len(e) - 1 for e in pf.edges)
+    near = np.zeros((n_levels,) * d, np.float64)  # padding bins stay outside the support
+    near[tuple(slice(0, n) for n in shape)] = bin_distance(shape, pf.index) <= SUPPORT_BINS
+    return FitData(levels, r, train, heldout, near.ravel())
 
 
 class GenomeErrors(NamedTuple):
     train_l1: jax.Array  # sum |P - r| over training pf points (the paper's fitness)
     heldout_l1: jax.Array
     train_sse: jax.Array  # sum (P - r)^2 over training points (for AIC)
+    negative: jax.Array  # sum of max(0, -P) over the support cells: predicted slippage below 0
     coef: jax.Array
     ok: jax.Array
 
@@ -83,16 +90,21 @@ def genome_errors(genes: Genes, data: FitData, n_active, max_condition: float) -
     G, h, ok = grid_gram(F, data.train, data.train * data.r)
     sol = solve_normal_equations(G, h, active, max_condition=max_condition, ok=ok, exact_condition=False)
     used = (data.train + data.heldout) > 0
-    err = jnp.where(used, grid_values(F, sol.coef) - data.r, 0.0)
+    p = grid_values(F, sol.coef)
+    err = jnp.where(used, p - data.r, 0.0)
     ok = sol.ok & jnp.all(jnp.isfinite(err), axis=-1)
     def total(per_cell):  # over the grid cells of each genome
         return jnp.where(ok, jnp.sum(per_cell, axis=-1), INVALID_FITNESS)
 
     l1 = jnp.abs(err)
+    below = jnp.where(data.support > 0, jnp.maximum(-p, 0.0), 0.0)
     return GenomeErrors(total(data.train * l1), total(data.heldout * l1), total(data.train * err**2),
-                        sol.coef, ok)
+                        total(below), sol.coef, ok)
 
 
-def population_fitness(genes: Genes, data: FitData, n_active, max_condition: float):
-    """Fitness of a population (P, m, d) of genomes, all in one batch."""
-    return genome_errors(genes, data, n_active, max_condition).train_l1
+def population_fitness(genes: Genes, data: FitData, n_active, max_condition: float,
+                       negative_weight: float = 0.0):
+    """Fitness of a population (P, m, d) of genomes, all in one batch: the paper's sum of
+    distances, plus ``negative_weight`` times the negative slippage P predicts on the support."""
+    e = genome_errors(genes, data, n_active, max_condition)
+    return e.train_l1 + negative_weight * e.negative

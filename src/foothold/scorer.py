@@ -31,16 +31,13 @@ import numpy as np
 
 from foothold import robot, runs
 from foothold.basis import DecisionSurface, Genes, surface_values, within_bounds
+from foothold.cells import SUPPORT_BINS, bin_distance
 
 K_DISTANCE = 8.0  # 1/m: the paper's k in eq. (14); K4 in metres
 LOCAL_MAP = 15  # cells per side of a local map (7.5 cm at 5 mm)
 # /2: features on the foot surface (feature_surface, foot_radius) and the support grid
 FORMAT_VERSION = 2
 FORMAT_NAME = "foothold.scorer"
-# A cell's K may lie this many bins (Chebyshev, in the pf grid of learning) from the nearest
-# populated bin. P is fitted to the cell means at bin centres: within one bin of them it
-# interpolates between fitted points; two bins out it extrapolates over a bin it never saw.
-SUPPORT_BINS = 1
 
 # Per-cell verdicts; the lowest code that applies is reported.
 EXCLUSION = {"ok": 0, "unreachable": 1, "unknown": 2, "weak": 3}
@@ -90,21 +87,7 @@ class Support(NamedTuple):
         for e in edges:
             if not (np.isfinite(e).all() and np.all(np.diff(e) > 0)):
                 raise ScorerFormatError("support grid edges must be finite and increasing")
-        distance = np.full(shape, cap, np.int32)
-        reached = np.zeros(shape, bool)
-        reached[tuple(occupied.T)] = True
-        distance[reached] = 0
-        for step in range(1, cap):  # Chebyshev dilation, one ring of bins per step
-            grown = reached.copy()
-            for axis in range(len(shape)):
-                for shift in (1, -1):
-                    moved = np.roll(grown, shift, axis=axis)
-                    edge = [slice(None)] * len(shape)
-                    edge[axis] = 0 if shift == 1 else -1
-                    moved[tuple(edge)] = False
-                    grown |= moved
-            distance[grown & ~reached] = step
-            reached = grown
+        distance = bin_distance(shape, occupied, cap)
         return cls(tuple(edges), shape, distance.ravel(), occupied)
 
     def arrays(self, dtype=jnp.float32) -> tuple:
