@@ -21,7 +21,6 @@ the same bytes as an uninterrupted one; a folder holding another config is refus
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -264,27 +263,14 @@ def _new_manifest(config: SweepConfig, meta: dict[str, Any]) -> dict[str, Any]:
 
 
 def _kept_records(out: Path, manifest: dict[str, Any], config: SweepConfig) -> list[dict[str, Any]]:
-    """Shard records of an earlier run worth keeping: a well-formed record (dataset.record_problem),
-    the first of its index, whose file still matches its checksum and holds exactly the trials
-    the plan gives that shard. The kept record is recomputed from the file, so counts edited in
-    the manifest are repaired, as are lost or doubled records: anything else is recomputed."""
-    kept: dict[int, dict[str, Any]] = {}
-    records = manifest.get("shards", [])
-    for rec in records if isinstance(records, list) else []:
-        if dataset.record_problem(rec, config.n_shards) or rec["index"] in kept:
-            continue
-        path = out / rec["name"]
-        data = path.read_bytes() if path.is_file() else b""
-        if hashlib.sha256(data).hexdigest() != rec["sha256"]:
-            continue
-        try:
-            checked = dataset.decode_shard(data, config.shard_trials, where=path)
-        except dataset.DatasetError:
-            continue
-        rows, valid = shard_rows(config.n_trials, config.shard_trials, rec["index"])
-        if np.array_equal(checked["trial"], np.where(valid, rows, -1)):
-            kept[rec["index"]] = dataset.shard_record(rec["index"], data, checked)._asdict()
-    return [kept[i] for i in sorted(kept)]
+    """Shard records of an earlier sweep worth keeping (dataset.kept_records): each file holds
+    exactly the trials the plan gives its shard."""
+    def planned(index: int, checked) -> bool:
+        rows, valid = shard_rows(config.n_trials, config.shard_trials, index)
+        return np.array_equal(checked["trial"], np.where(valid, rows, -1))
+
+    return dataset.kept_records(out, manifest, config.n_shards, "primitive_sweep",
+                                lambda rec: config.shard_trials, planned)
 
 
 def _resumable(config: SweepConfig) -> Callable[[Path], None]:

@@ -320,6 +320,32 @@ def _is_count(value: Any, low: int = 0) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= low
 
 
+def kept_records(out: Path, manifest: Mapping[str, Any], n_shards: int, kind: str,
+                 n_trials: Callable[[dict[str, Any]], int],
+                 planned: Callable[[int, Mapping[str, np.ndarray]], bool]) -> list[dict[str, Any]]:
+    """Shard records of an earlier run worth keeping, for a resume: a well-formed record
+    (``record_problem``), the first of its index, whose file still matches its checksum, decodes
+    with ``n_trials(record)`` trials and holds what the plan gives that shard
+    (``planned(index, arrays)``). The kept record is recomputed from the file, so counts edited
+    in the manifest are repaired, as are lost or doubled records: anything else is recomputed."""
+    kept: dict[int, dict[str, Any]] = {}
+    records = manifest.get("shards", [])
+    for rec in records if isinstance(records, list) else []:
+        if record_problem(rec, n_shards, kind) or rec["index"] in kept:
+            continue
+        path = Path(out) / rec["name"]
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != rec["sha256"]:
+            continue
+        try:
+            checked = decode_shard(data, n_trials(rec), where=path, kind=kind)
+        except DatasetError:
+            continue
+        if planned(rec["index"], checked):
+            kept[rec["index"]] = shard_record(rec["index"], data, checked, kind)._asdict()
+    return [kept[i] for i in sorted(kept)]
+
+
 def record_problem(record: Any, n_shards: int, kind: str = "primitive_sweep") -> str | None:
     """Why a manifest's shard record cannot be trusted, or None when it is well formed: known
     keys and types, index inside the sweep, the file name of that index (never a path), a

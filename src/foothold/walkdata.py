@@ -13,7 +13,6 @@ cell's K1..K4 on the foot surface, f, the sliding at the contact and its slippag
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -85,26 +84,14 @@ def _shard_runs(config: WalkDataConfig, index: int) -> tuple[np.ndarray, np.ndar
 
 
 def _kept_records(out: Path, manifest: dict[str, Any], config: WalkDataConfig) -> list[dict[str, Any]]:
-    """Shard records of an earlier run worth keeping: well formed, the first of their index, a
-    file matching its checksum that holds exactly the runs the plan gives that shard (the record
-    is recomputed from the file); anything else is walked again."""
-    kept: dict[int, dict[str, Any]] = {}
-    records = manifest.get("shards", [])
-    for rec in records if isinstance(records, list) else []:
-        if dataset.record_problem(rec, config.n_shards, "walk") or rec["index"] in kept:
-            continue
-        path = out / rec["name"]
-        data = path.read_bytes() if path.is_file() else b""
-        if hashlib.sha256(data).hexdigest() != rec["sha256"]:
-            continue
-        try:
-            checked = dataset.decode_shard(data, int(rec["n_trials"]), where=path, kind="walk")
-        except dataset.DatasetError:
-            continue
-        run_index, valid = _shard_runs(config, rec["index"])
-        if set(np.unique(checked["trial"][checked["trial"] >= 0])) == set(run_index[valid].tolist()):
-            kept[rec["index"]] = dataset.shard_record(rec["index"], data, checked, "walk")._asdict()
-    return [kept[i] for i in sorted(kept)]
+    """Shard records of an earlier run worth keeping (dataset.kept_records): each file holds
+    exactly the runs the plan gives its shard; anything else is walked again."""
+    def planned(index: int, checked) -> bool:
+        run_index, valid = _shard_runs(config, index)
+        return set(np.unique(checked["trial"][checked["trial"] >= 0])) == set(run_index[valid].tolist())
+
+    return dataset.kept_records(out, manifest, config.n_shards, "walk",
+                                lambda rec: int(rec["n_trials"]), planned)
 
 
 def shard_arrays(rows: walk_sim.Stances, run_index: np.ndarray, valid: np.ndarray, terrain) -> dict[str, np.ndarray]:
