@@ -218,13 +218,15 @@ def shard_record(index: int, data: bytes, checked: Mapping[str, np.ndarray],
     )
 
 
-def write_shard(run_dir: str | os.PathLike, index: int, arrays: Mapping[str, np.ndarray]) -> ShardRecord:
-    """Validates and atomically writes shard ``index``; returns its manifest record."""
+def write_shard(run_dir: str | os.PathLike, index: int, arrays: Mapping[str, np.ndarray],
+                kind: str = "primitive_sweep") -> ShardRecord:
+    """Validates and atomically writes shard ``index`` of a dataset of ``kind``; returns its
+    manifest record."""
     n_trials = int(np.asarray(arrays["trial"]).shape[0]) if "trial" in arrays else -1
-    checked = validate_shard_arrays(arrays, n_trials)
+    checked = validate_shard_arrays(arrays, n_trials, _fields(kind))
     data = encode_shard(checked)
     runs.atomic_write_bytes(Path(run_dir) / shard_name(index), data)
-    return shard_record(index, data, checked)
+    return shard_record(index, data, checked, kind)
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -401,6 +403,9 @@ def check_manifest(manifest: Mapping[str, Any], where: str | os.PathLike = "mani
                            f"resume the sweep with --resume to recompute the missing ones")
     if manifest.get("counts") != summarise_counts(records, kind):
         raise DatasetError(f"{where}: its counts do not add up to its shard records")
+    if kind != "primitive_sweep":
+        # a walk's records count stance rows, its manifest runs: load_samples checks the runs
+        return sorted(records, key=lambda r: r["index"])
     expected = manifest.get("n_trials")
     if complete and expected is not None and expected != sum(r["n_valid"] for r in records):
         raise DatasetError(f"{where}: {expected} trials planned, its shards hold "
@@ -481,6 +486,8 @@ def load_samples(run_dir: str | os.PathLike, *, allow_incomplete: bool = False) 
         if ids & seen:
             raise DatasetError(f"{where}: a trial appears in more than one shard")
         seen |= ids
+    if kind == "walk" and manifest["complete"] and len(seen) != manifest.get("n_trials"):
+        raise DatasetError(f"{where}: {manifest.get('n_trials')} runs planned, its shards hold {len(seen)}")
     parts = [flatten(shard) for shard in shards]
     return {name: np.concatenate([p[name] for p in parts], axis=0) for name in parts[0]}
 
