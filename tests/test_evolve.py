@@ -175,8 +175,9 @@ def test_planted_surface_heldout_r2(strategy):
     lo, hi = [-0.08, 0.0, 0.8], [0.08, 0.3, 3.0]
     K = rng.uniform(lo, hi, size=(30000, 3))
     r = _planted3(K) + 0.05 * rng.normal(size=len(K))
+    # the planted function is not a slippage (it goes below zero): no non-negativity penalty
     config = EvolveConfig(strategy=strategy, population=256, generations=200, chunk=25,
-                          n_genes=(6, 10), bins=10)
+                          n_genes=(6, 10), bins=10, negative_weight=0.0)
     surface = evolve.fit_decision_surface(K, r, config, progress=False)
     K_test = rng.uniform(lo, hi, size=(5000, 3))
     truth = _planted3(K_test)

@@ -22,7 +22,9 @@ LEVEL_DEG = 3.0
 FLAT_SLIPPAGE_MEDIAN_MAX = 0.01  # the label issue's flat-ground floor (sliding at the contact)
 FLAT_SLIPPAGE_MAX = 0.02
 PATH_AGREEMENT = 0.01  # m, MJX against MuJoCo C after 20 flat steps
-RANK_AGREEMENT = 0.9  # Spearman of per-stance sliding, MJX against C, rough walk
+RANK_AGREEMENT = 0.9  # Spearman of per-stance sliding, MJX against C, rough walk, same footholds
+SAME_FOOTHOLD_STEPS = 10  # the engines choose the same cells for at least this many rough steps
+MEDIAN_RATIO = 1.5  # median per-stance sliding of the whole rough walk, MJX / C
 
 
 def _flat(size=1.2):
@@ -145,4 +147,14 @@ def test_mjx_and_mujoco_c_walk_alike(flat_walk_c):
     start = [[-0.2, 0.0, 0.0]]
     rc = walk_sim.stances(_walk(rough, rough_config, starts=start), rough_config)
     rm = walk_sim.stances(_walk(rough, dataclasses.replace(rough_config, backend="mjx"), starts=start), rough_config)
-    assert spearmanr(rc.sliding, rm.sliding).statistic >= RANK_AGREEMENT
+    assert np.array_equal(rc.step, rm.step) and np.array_equal(rc.leg, rm.leg)
+    # each swing is placed from the measured pose, so the two engines' round-off grows over a
+    # rough walk until a foothold lands one cell over (step 13 of 20 here) and the walks part;
+    # until then they must agree stance by stance, and afterwards in distribution
+    apart = np.any(rc.cell != rm.cell, axis=1)
+    first = int(rc.step[apart].min()) if apart.any() else rough_config.steps
+    assert first >= SAME_FOOTHOLD_STEPS
+    before = rc.step < first
+    assert spearmanr(rc.sliding[before], rm.sliding[before]).statistic >= RANK_AGREEMENT
+    ratio = np.median(rm.sliding) / np.median(rc.sliding)
+    assert 1 / MEDIAN_RATIO <= ratio <= MEDIAN_RATIO
