@@ -27,7 +27,8 @@ def tiny_reproduction(tmp_path_factory):
         walk_data=DATA,
         evolve=EvolveConfig(population=16, generations=25, chunk=25, n_genes=(2,), refine_steps=0,
                             bins=4, min_count=1),
-        experiment=experiments.ExperimentConfig(walk=WALK, terrain_seed=0, runs=1, terrain_size=(1.2, 1.2)))
+        experiment=experiments.ExperimentConfig(walk=WALK, terrain_seed=0, runs=1, terrain_size=(1.2, 1.2)),
+        render_frames=3)
     out = tmp_path_factory.mktemp("reproduce") / "run"
     return out, reproduce.reproduce(config, out, progress=False)
 
@@ -45,7 +46,18 @@ def test_every_stage_writes_its_folder_and_the_summary_holds_the_conditions(tiny
         assert np.isfinite(condition["final_slippage_mean"]) and condition["final_slippage_mean"] >= 0
     # random footholds stand farther from the expected ones than any scorer lets them (k K4)
     assert summary["conditions"]["random"]["mean_k4_mm"] > summary["conditions"]["prim_k123"]["mean_k4_mm"]
-    assert set(summary["seconds"]) >= {"sweep", "walkdata", "experiments"}
+    assert set(summary["seconds"]) >= {"sweep", "walkdata", "experiments", "renders"}
+    # one GIF per condition, linked from the report
+    report = (out / "report.md").read_text()
+    assert set(summary["renders"]) == set(reproduce.CONDITIONS)
+    for condition, path in summary["renders"].items():
+        assert (out / path).is_file() and (out / path).read_bytes()[:6] == b"GIF89a"
+        assert f"[{condition}]({path})" in report
+
+
+def test_bad_render_frames_are_refused():
+    with pytest.raises(reproduce.ReproduceError, match="render_frames"):
+        dataclasses.replace(reproduce.preset("quick"), render_frames=1)
 
 
 def test_walking_data_load_as_a_dataset_of_every_run(tiny_reproduction):

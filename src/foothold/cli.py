@@ -510,18 +510,25 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
                         help="test terrain seed (the walking data use seed + 1; default the preset's)")
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
                         help="every stage's engine: auto = MJX on a GPU, MuJoCo C otherwise (default auto)")
+    parser.add_argument("--render-frames", type=int, default=None,
+                        help="frames of the GIF of each condition's first run (0: no renders; "
+                             "default the preset's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     _leaf(parser, _cmd_reproduce)
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
+    import dataclasses
     import json
 
+    _headless_gl()
     from foothold import reproduce
 
     config = reproduce.preset(args.preset).with_backend(args.backend)
     if args.terrain_seed is not None:
         config = config.with_terrain_seed(args.terrain_seed)
+    if args.render_frames is not None:
+        config = dataclasses.replace(config, render_frames=args.render_frames)
     summary = reproduce.reproduce(config, args.out, progress=not args.no_progress)
     print(json.dumps({"expected": summary["expected"], "seconds": summary["seconds"]}, indent=1))
     return 0

@@ -215,7 +215,8 @@ def walk_run(config: WalkRunConfig, out, *, progress: bool = True) -> dict:
     return {k: v for k, v in results.items() if not k.startswith("_")}
 
 
-def render_walk(walk_dir, out, *, walker: int = 0, frames: int = 120, fps: float = 12.0) -> Path:
+def render_walk(walk_dir, out, *, walker: int = 0, frames: int = 120, fps: float = 12.0,
+                size: tuple[int, int] = (480, 360)) -> Path:
     """An animated GIF of one walker of a walk run folder (``walks.npz``): the robot over its
     terrain (flat ground for a ``flat`` condition), the camera following the trunk, the footholds
     it chose so far marked green. Returns the GIF's path."""
@@ -252,4 +253,4 @@ def render_walk(walk_dir, out, *, walker: int = 0, frames: int = 120, fps: float
         markers.append([Marker((float(a), float(b), float(c)), (0.1, 0.8, 0.2, 1.0), 0.003)
                         for (a, b), c in zip(xy[-60:], z[-60:])])
     return render.render_trajectory(model, hfield, flat_qpos, out, markers_per_frame=markers, fps=fps,
-                                    shadows=False)
+                                    width=size[0], height=size[1], shadows=False)

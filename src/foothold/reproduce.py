@@ -37,8 +37,13 @@ class ReproduceConfig:
     walk_data: walkdata.WalkDataConfig = dataclasses.field(default_factory=walkdata.WalkDataConfig)
     evolve: EvolveConfig = dataclasses.field(default_factory=EvolveConfig)
     experiment: experiments.ExperimentConfig = dataclasses.field(default_factory=experiments.ExperimentConfig)
+    # frames of the GIF of each condition's first run (experiments/renders/; 0: no renders)
+    render_frames: int = 48
 
     def __post_init__(self):
+        if not (isinstance(self.render_frames, int) and not isinstance(self.render_frames, bool)
+                and (self.render_frames == 0 or 2 <= self.render_frames <= 2000)):
+            raise ReproduceError(f"render_frames must be 0 or an integer in [2, 2000], got {self.render_frames!r}")
         if self.walk_data.terrain_seed == self.experiment.terrain_seed:
             raise ReproduceError("the walking data must come from another terrain than the test terrain "
                                  f"(both seed {self.experiment.terrain_seed})")
@@ -68,7 +73,8 @@ def presets() -> dict[str, ReproduceConfig]:
                                              runs_per_shard=4, terrain_seed=1),
             evolve=EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6),
                                 refine_steps=100, bins=8, min_count=2),
-            experiment=experiments.ExperimentConfig(walk=quick_walk, terrain_seed=0, runs=3)),
+            experiment=experiments.ExperimentConfig(walk=quick_walk, terrain_seed=0, runs=3),
+            render_frames=24),
         # the paper: 5,600 trials, 8 square walks of 350 steps, the full EA, the 350-step square
         "paper": ReproduceConfig(
             walk_data=walkdata.WalkDataConfig(walk=dataclasses.replace(square, seed=1), runs=8,
@@ -120,6 +126,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
     exp_dir = root / "experiments"
     exp_dir.mkdir(exist_ok=True)
     experiments.write_results(results, exp_dir, test, conditions=CONDITIONS)
+    renders = timed("renders", lambda: _render_conditions(config, exp_dir)) if config.render_frames else {}
     summary = {
         "conditions": {c: {k: v for k, v in r.items() if "curves" not in k} for c, r in results["conditions"].items()},
         "expected": _expected(results),
@@ -128,6 +135,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
         "backend": config.experiment.walk.backend,
         "seconds": seconds,
         "walk_env_steps_per_s": results["env_steps_per_s"],
+        "renders": renders,
     }
     runs.atomic_write_json(root / "summary.json", summary)
     (root / "report.md").write_text(report_markdown(summary, config, root))
@@ -146,6 +154,23 @@ def _expected(results: dict) -> dict:
     }
 
 
+def _render_conditions(config: ReproduceConfig, exp_dir: Path) -> dict:
+    """One GIF per condition (its first run) under ``experiments/renders/``; {condition: path
+    relative to the run folder}, or {"skipped": why} where no OpenGL context can be made."""
+    from foothold import render
+
+    try:
+        render.check_gl()
+    except render.GLContextError as exc:
+        return {"skipped": str(exc).splitlines()[0]}
+    out = exp_dir / "renders"
+    out.mkdir(exist_ok=True)
+    return {c: str(experiments.render_walk(exp_dir, out / f"{c}.gif", walker=i * config.experiment.runs,
+                                           frames=config.render_frames, size=(320, 240))
+                   .relative_to(exp_dir.parent))
+            for i, c in enumerate(CONDITIONS)}
+
+
 def report_markdown(summary: dict, config: ReproduceConfig, root: Path) -> str:
     lines = ["# Adaptive foothold selection, reproduced", "",
              f"Test terrain: rough mock-up seed {summary['test_terrain_seed']} "
@@ -161,6 +186,12 @@ def report_markdown(summary: dict, config: ReproduceConfig, root: Path) -> str:
         lines.append(f"| {c} | {r['final_slippage_mean']:.3f} ± {r['final_slippage_std']:.3f} | "
                      f"{r['final_sliding_m_mean']:.4f} ± {r['final_sliding_m_std']:.4f} | "
                      f"{r['median_slippage']:.4f} | {r['mean_k4_mm']:.1f} | {r['unreachable_stances']} | {r['falls']} |")
+    renders = summary.get("renders", {})
+    if "skipped" in renders:
+        lines += ["", f"Renders skipped: {renders['skipped']}"]
+    elif renders:
+        lines += ["", "Renders (each condition's first run, chosen footholds green): "
+                  + ", ".join(f"[{c}]({p})" for c, p in renders.items())]
     lines += ["", "The paper's findings, measured here:", ""]
     lines += [f"- {k}: **{v}**" for k, v in summary["expected"].items()]
     lines += ["", "Time per stage (s): " + ", ".join(f"{k} {v}" for k, v in summary["seconds"].items()),
