@@ -99,7 +99,8 @@ def test_bench_command_writes_records_of_a_stage(tmp_path, capsys):
     assert names == ["features_numpy", "features_jit", "features_jit_checked", "features_jit_vs_numpy",
                      "features_jit_checked_vs_numpy"]
     jit = records[1]
-    assert jit["compile_s"] >= 0 and jit["run_s"] > 0 and jit["throughput"] == pytest.approx(1 / jit["run_s"])
+    assert jit["compile_s"] >= 0 and jit["run_s"] > 0
+    assert jit["throughput"] == pytest.approx(1 / jit["run_s"], rel=1e-5)  # run_s is kept to 6 digits
     assert records[3]["throughput"] == pytest.approx(records[1]["throughput"] / records[0]["throughput"])
     assert jit["extra"]["max_abs_error_vs_numpy"]["k1_m"] < 1e-5
 
