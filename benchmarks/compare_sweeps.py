@@ -7,7 +7,7 @@ the foot surface). The two sweeps must come from the same plan (same trials and 
 
     PYTHONPATH=src python benchmarks/compare_sweeps.py runs/paper_c runs/paper_mjx_cpu
 
-Writes benchmarks/results/sweep_parity_<a>_vs_<b>.json.
+Writes benchmarks/acceptance/sweep_parity_<a>_vs_<b>.json.
 """
 
 from __future__ import annotations
@@ -71,11 +71,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("a", help="first sweep run folder (e.g. MuJoCo C)")
     parser.add_argument("b", help="second sweep run folder of the same plan (e.g. MJX)")
-    parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
+    parser.add_argument("--out", default=None, help="JSON path (default benchmarks/acceptance/...)")
     args = parser.parse_args(argv)
     result = compare(args.a, args.b)
     result["meta"] = run_metadata()
-    out = Path(args.out or Path(__file__).parent / "results"
+    out = Path(args.out or Path(__file__).parent / "acceptance"
                / f"sweep_parity_{Path(args.a).name}_vs_{Path(args.b).name}.json")
     atomic_write_json(out, result)
     print(f"spearman {result['spearman']:.4f} over {result['ok_both']} samples ok in both; "
