@@ -277,17 +277,19 @@ def test_deterministic_xla_request(monkeypatch):
 
 # --- concurrent writers, damaged manifests, interrupts (issue 14) -------------------------
 
-# One sweep process of the test below: TINY with MuJoCo C, each batch slowed by 1 s so that two
-# runs overlap; it waits for "go" on stdin, so both start together, and exits with the code the
-# CLI would give a run folder in use (75).
-_CONCURRENT = """
+# The sweep of the subprocess tests: TINY on MuJoCo C, each batch slowed by 1 s so that runs overlap
+_SLOW_TINY = """
 import dataclasses, sys, time
-from foothold import collect, runs, trials
+from foothold import collect, devices, runs, trials
 TINY = collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
                            trial=dataclasses.replace(trials.TrialConfig(), backend="c"))
 def slow(batch, config):
     time.sleep(1.0)
     return trials.run_trials(batch, config)
+"""
+# One sweep process of the test below: it waits for "go" on stdin, so two start together, and
+# exits with the code the CLI would give a run folder in use (75).
+_CONCURRENT = _SLOW_TINY + """
 max_shards = None if sys.argv[2] == "all" else int(sys.argv[2])
 print("ready", flush=True)
 sys.stdin.readline()
@@ -464,14 +466,7 @@ def test_sigint_during_a_real_sweep_ends_in_one_line(tmp_path):
 
 # --- several processes, several devices (issue 18) ----------------------------------------
 
-_GROUP_MEMBER = """
-import dataclasses, sys, time
-from foothold import collect, devices, trials
-TINY = collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
-                           trial=dataclasses.replace(trials.TrialConfig(), backend="c"))
-def slow(batch, config):
-    time.sleep(1.0)
-    return trials.run_trials(batch, config)
+_GROUP_MEMBER = _SLOW_TINY + """
 group = devices.ProcessGroup(coordinator=sys.argv[2], num_processes=2, process_id=int(sys.argv[3]))
 collect.collect_primitives(TINY, sys.argv[1], progress=False, figures=False, run_batch=slow, processes=group)
 """
