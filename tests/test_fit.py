@@ -156,7 +156,7 @@ def _score_files(tmp_path, **scorer_fields):
     genes = Genes(np.array([[POWER, POWER, POWER], [POWER, SIN, POWER]]), np.zeros((2, 3)),
                   np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
     bounds = FeatureBounds(np.array([-0.2, 0.0, 0.0]), np.array([0.2, 0.4, np.pi]))
-    obj = Scorer(DecisionSurface(genes, np.array([0.1, 2.0, 0.5]), bounds)).to_dict()
+    obj = Scorer(DecisionSurface(genes, np.array([3.0, 2.0, 0.5]), bounds)).to_dict()
     for name, value in scorer_fields.items():
         if name == "coef":
             obj["surface"]["coef"] = value

@@ -46,13 +46,19 @@ def test_every_stage_writes_its_folder_and_the_summary_holds_the_conditions(tiny
         assert np.isfinite(condition["final_slippage_mean"]) and condition["final_slippage_mean"] >= 0
     # random footholds stand farther from the expected ones than any scorer lets them (k K4)
     assert summary["conditions"]["random"]["mean_k4_mm"] > summary["conditions"]["prim_k123"]["mean_k4_mm"]
-    assert set(summary["seconds"]) >= {"sweep", "walkdata", "experiments", "renders"}
+    assert set(summary["seconds"]) >= {"sweep", "walkdata", "support", "experiments", "renders"}
+    # each scorer's support on the test terrain; no admissible cell predicts a negative slippage
+    assert set(summary["support"]) == set(reproduce.FITS)
+    for support in summary["support"].values():
+        assert 0 <= support["terrain_unknown_fraction"] <= 1 and 0 <= support["walk_map_unknown_fraction"] <= 1
+        assert support["min_p_admissible"] is None or support["min_p_admissible"] >= 0
     # one GIF per condition, linked from the report
     report = (out / "report.md").read_text()
     assert set(summary["renders"]) == set(reproduce.CONDITIONS)
     for condition, path in summary["renders"].items():
         assert (out / path).is_file() and (out / path).read_bytes()[:6] == b"GIF89a"
         assert f"[{condition}]({path})" in report
+    assert "Where each scorer can judge the test terrain" in report
 
 
 def test_bad_render_frames_are_refused():

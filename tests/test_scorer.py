@@ -13,17 +13,17 @@ N = scorer.LOCAL_MAP
 
 
 def _surface():
-    """P = 0.1 + 2 (K1n - 0) + 0.5 sin(K2n) with K normalised by the bounds below."""
+    """P = 3 + 2 K1n + 0.5 sin(K2n) with K normalised by the bounds below (P > 0.5 on them)."""
     genes = Genes(np.array([[POWER, POWER, POWER], [POWER, SIN, POWER]]),
                   np.zeros((2, 3)), np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
     bounds = FeatureBounds(np.array([-0.1, 0.0, 0.0]), np.array([0.1, 0.2, np.pi]))
-    return DecisionSurface(genes, np.array([0.1, 2.0, 0.5]), bounds, {"note": "test"})
+    return DecisionSurface(genes, np.array([3.0, 2.0, 0.5]), bounds, {"note": "test"})
 
 
 def _expected_p(K):
     k1n = 2 * (K[..., 0] + 0.1) / 0.2 - 1
     k2n = 2 * K[..., 1] / 0.2 - 1
-    return 0.1 + 2.0 * k1n + 0.5 * np.sin(k2n)
+    return 3.0 + 2.0 * k1n + 0.5 * np.sin(k2n)
 
 
 @pytest.fixture
@@ -71,12 +71,28 @@ def test_exclusions_unreachable_weak_unknown(maps):
     assert not none.found[0] and np.isinf(none.best_q[0])
 
 
+def test_a_negative_p_is_unknown_never_a_foothold(maps):
+    """P < 0 predicts a negative slippage: the surface extrapolates there, so the cell is
+    unknown, even where its Q would be the map's lowest."""
+    K, k4 = maps
+    genes = Genes(np.array([[POWER, POWER]]), np.zeros((1, 2)), np.array([[1.0, 0.0]]))
+    bounds = FeatureBounds(np.array([-0.1, 0.0]), np.array([0.1, 0.2]))
+    s = Scorer(DecisionSurface(genes, np.array([0.5, 1.0]), bounds), features=("k1", "k2"))  # P = 0.5 + K1n
+    p = 0.5 + 2 * (K[..., 0] + 0.1) / 0.2 - 1
+    assert (p < 0).any() and (p >= 0).any()
+    out = s.select(K[None], k4)
+    np.testing.assert_array_equal(out.verdict[0] == EXCLUSION["unknown"], p < 0)
+    q = p + 8.0 * k4
+    assert out.best_q[0] == pytest.approx(q[p >= 0].min()) and p[tuple(out.best_rc[0])] >= 0
+    assert q.min() < out.best_q[0]  # the lowest Q of the map was a negative P
+
+
 def test_batched_over_maps_and_legs_equals_single_calls(rng, maps):
     _, k4 = maps
     K = np.stack([rng.uniform(-0.09, 0.09, (2, 6, N, N)), rng.uniform(0.0, 0.2, (2, 6, N, N)),
                   rng.uniform(0.5, 3.0, (2, 6, N, N))], axis=-1)
     reachable = rng.uniform(size=(2, 6, N, N)) > 0.3
-    s = Scorer(_surface(), ScorerConfig(q_threshold=1.5))
+    s = Scorer(_surface(), ScorerConfig(q_threshold=4.4))
     batched = s.select(K, k4, reachable)
     assert batched.best_rc.shape == (2, 6, 2)
     for i in range(2):
@@ -90,9 +106,9 @@ def test_pure_float32_path_agrees_with_select(maps):
     import jax
 
     K, k4 = maps
-    s = Scorer(_surface(), ScorerConfig(q_threshold=1.0))
+    s = Scorer(_surface(), ScorerConfig(q_threshold=3.9))
     ref = s.select(K[None], k4)
-    pure = jax.jit(lambda sf, K, k4: scorer.assess_local_maps(sf, K, k4, True, k=8.0, q_threshold=1.0))
+    pure = jax.jit(lambda sf, K, k4: scorer.assess_local_maps(sf, K, k4, True, k=8.0, q_threshold=3.9))
     out = pure(s.surface_arrays(), np.asarray(K[None], np.float32), np.asarray(k4, np.float32))
     assert out.q.dtype == np.float32
     np.testing.assert_allclose(np.asarray(out.q), ref.q, rtol=1e-5, atol=1e-5)
@@ -112,7 +128,7 @@ def test_two_feature_scorer_uses_k1_k2_only(maps):
 
 def test_save_load_roundtrip(tmp_path, maps):
     K, k4 = maps
-    s = Scorer(_surface(), ScorerConfig(q_threshold=0.7, bounds_tolerance=0.05))
+    s = Scorer(_surface(), ScorerConfig(q_threshold=3.6, bounds_tolerance=0.05))
     path = tmp_path / "scorer.json"
     s.save(path)
     loaded = Scorer.load(path)

@@ -121,6 +121,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
         fit_config = fit.FitRunConfig(data=str(root / data), features=features, evolve=config.evolve)
         scorers[name] = timed(f"fit_{name}", lambda c=fit_config, n=name: fit.fit_run(c, root / f"fit_{n}",
                                                                                    progress=progress))
+    support = timed("support", lambda: {name: _support(s, test) for name, s in scorers.items()})
     results = timed("experiments", lambda: experiments.run_conditions(config.experiment, CONDITIONS, scorers,
                                                                       terrain=test, progress=progress))
     exp_dir = root / "experiments"
@@ -130,6 +131,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
     summary = {
         "conditions": {c: {k: v for k, v in r.items() if "curves" not in k} for c, r in results["conditions"].items()},
         "expected": _expected(results),
+        "support": support,
         "test_terrain_seed": config.experiment.terrain_seed,
         "walking_data_terrain_seed": config.walk_data.terrain_seed,
         "backend": config.experiment.walk.backend,
@@ -152,6 +154,20 @@ def _expected(results: dict) -> dict:
         "prim_k123 <= walk_k123": final["prim_k123"] <= final["walk_k123"],
         "ratio prim_k123 / random": round(final["prim_k123"] / max(final["random"], 1e-12), 3),
     }
+
+
+def _support(scorer, terrain) -> dict:
+    """Where a scorer can judge the test terrain: the share of unknown cells over the whole
+    terrain and over a straight walk's local maps (outside the learned bounds, far from every
+    pf point, or P < 0), how often the map centre is chosen there, the lowest admissible P."""
+    from foothold import score
+
+    whole = score.terrain_unknown_fraction(scorer, terrain)
+    walk = score.walk_map_report(scorer, terrain)
+    return {"terrain_unknown_fraction": whole["unknown_fraction"],
+            "walk_map_unknown_fraction": walk["unknown_fraction"],
+            "chosen_centre_fraction": walk["chosen_centre_fraction"],
+            "min_p_admissible": whole["min_p_admissible"]}
 
 
 def _render_conditions(config: ReproduceConfig, exp_dir: Path) -> dict:
@@ -192,6 +208,14 @@ def report_markdown(summary: dict, config: ReproduceConfig, root: Path) -> str:
     elif renders:
         lines += ["", "Renders (each condition's first run, chosen footholds green): "
                   + ", ".join(f"[{c}]({p})" for c, p in renders.items())]
+    lines += ["", "Where each scorer can judge the test terrain (unknown: outside the learned bounds, far "
+              "from every pf point, or P < 0):", "",
+              "| scorer | unknown cells, whole terrain | unknown cells, straight walk's local maps | "
+              "map centre chosen | lowest admissible P |", "| --- | --- | --- | --- | --- |"]
+    for name, r in summary["support"].items():
+        low = "none" if r["min_p_admissible"] is None else f"{r['min_p_admissible']:.4f}"
+        lines.append(f"| {name} | {r['terrain_unknown_fraction']:.2%} | {r['walk_map_unknown_fraction']:.2%} | "
+                     f"{r['chosen_centre_fraction']:.2%} | {low} |")
     lines += ["", "The paper's findings, measured here:", ""]
     lines += [f"- {k}: **{v}**" for k, v in summary["expected"].items()]
     lines += ["", "Time per stage (s): " + ", ".join(f"{k} {v}" for k, v in summary["seconds"].items()),
