@@ -221,3 +221,24 @@ def test_mjx_walks_on_two_host_devices_agree_with_one(tmp_path):
     for name in ("cell", "found", "features", "finite"):
         np.testing.assert_array_equal(one[name], two[name], err_msg=name)
     np.testing.assert_allclose(one["qpos"][..., :3], two["qpos"][..., :3], atol=WALK_DEVICE_TOLERANCE, rtol=0)
+
+
+def test_host_map_gives_the_bits_of_one_call_for_any_chunking():
+    """Chunks of the leading axis in threads (the last one padded) give exactly what one call of
+    a world-by-world function gives on the whole batch, trees of outputs included."""
+    import jax
+    import jax.numpy as jnp
+
+    @jax.jit
+    def per_world(x, k):
+        return jax.lax.map(lambda a: (jnp.sin(a[0]) * jnp.exp(a[1]), a[1] * 2), (x, k))
+
+    rng = np.random.default_rng(3)
+    x, k = rng.normal(size=(37, 5)).astype(np.float32), rng.normal(size=(37,)).astype(np.float32)
+    with devices.on_host():
+        whole = [np.asarray(a) for a in per_world(x, k)]
+    for chunk, workers in ((1, 4), (8, 2), (10, 3), (37, None), (64, None)):
+        got = devices.host_map(per_world, [x, k], chunk=chunk, workers=workers)
+        assert len(got) == 2 and got[0].shape == (37, 5) and got[1].shape == (37,)
+        np.testing.assert_array_equal(got[0], whole[0])
+        np.testing.assert_array_equal(got[1], whole[1])

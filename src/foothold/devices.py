@@ -204,6 +204,42 @@ def on_host():
         yield
 
 
+# worlds per call of host_map: small enough that 16 host threads share a gpu-preset shard,
+# large enough that each call's dispatch is negligible against its work
+HOST_CHUNK = 256
+
+
+def host_map(fn, batched: Sequence[Any], *, chunk: int = HOST_CHUNK, workers: int | None = None):
+    """``fn(*batched)`` on the host's CPU, computed chunk by chunk of the leading axis in
+    parallel threads (XLA computes without the GIL), as numpy arrays of the same tree.
+
+    For jitted functions that compute item by item (``lax.map``), so the result has the bits of
+    one call on the whole batch; every chunk has the same shape (the last is padded by
+    repeating its last item), so ``fn`` compiles once for any batch. One XLA:CPU call of a
+    ``lax.map`` runs on one core, so a 16-core host plans a shard about 16x faster this way."""
+    import jax
+    import numpy as np
+    from concurrent.futures import ThreadPoolExecutor
+
+    batched = [np.asarray(a) for a in batched]
+    n = batched[0].shape[0]
+
+    def one(start: int):
+        part = [a[start:start + chunk] for a in batched]
+        short = min(chunk, n) - part[0].shape[0]
+        if short:
+            part = [np.concatenate([p, np.repeat(p[-1:], short, axis=0)]) for p in part]
+        with on_host():  # jax.default_device is per thread
+            return jax.tree.map(np.asarray, fn(*part))
+
+    starts = range(0, n, chunk)
+    if len(starts) == 1:
+        return one(0)
+    with ThreadPoolExecutor(min(len(starts), workers or os.cpu_count() or 1)) as pool:
+        outs = list(pool.map(one, starts))
+    return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
+
+
 # --- device kinds and memory --------------------------------------------------------------
 
 def device_kind(device: Any = None) -> str:

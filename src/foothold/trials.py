@@ -233,8 +233,9 @@ def resting_heights(heights: np.ndarray, footholds: np.ndarray) -> np.ndarray:
     of the foothold cells ``footholds (B, k, 2)`` (``foothold.foot_surface``, exact for
     MuJoCo's height-field surface)."""
     rc = world_xy_to_rc(footholds)
-    with devices.on_host():  # host work: beside the accelerator's physics, the same on every machine
-        return np.asarray(_resting_centres(np.asarray(heights, np.float32), rc.astype(np.int32)), np.float64)
+    # host work: beside the accelerator's physics, the same on every machine
+    return np.asarray(devices.host_map(_resting_centres, [np.asarray(heights, np.float32), rc.astype(np.int32)]),
+                      np.float64)
 
 
 class TrialPlan(NamedTuple):
@@ -298,12 +299,12 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     ground_z = foot_z - robot.FOOT_RADIUS
     trunk_z = ground_z.mean(axis=1) + config.height
     d = batch.direction  # (B, 2)
-    with devices.on_host():  # the plan is host work, on the host's CPU whatever the accelerator
-        ctrl, q0, ok = _joint_targets(
-            jnp.asarray(batch.footholds, jnp.float32), jnp.asarray(foot_z, jnp.float32),
-            jnp.asarray(trunk_z, jnp.float32), jnp.asarray(d, jnp.float32),
-            jnp.asarray(progress * config.step_length, jnp.float32), jnp.asarray(lift, jnp.float32),
-            config.dt)
+    # the plan is host work, on the host's CPU whatever the accelerator, world by world in threads
+    targets = functools.partial(_joint_targets, advance=np.asarray(progress * config.step_length, np.float32),
+                                lift=np.asarray(lift, np.float32), dt=config.dt)
+    ctrl, q0, ok = devices.host_map(targets, [np.asarray(batch.footholds, np.float32),
+                                              np.asarray(foot_z, np.float32), np.asarray(trunk_z, np.float32),
+                                              np.asarray(d, np.float32)])
     trunk0 = np.concatenate([progress[0] * config.step_length * d, trunk_z[:, None]], axis=1)
     qpos0 = np.concatenate([trunk0, np.tile([1.0, 0, 0, 0], (n, 1)), np.asarray(q0)], axis=1)
     disp = np.concatenate([config.step_length * d, np.zeros((n, 1))], axis=1)  # B's trunk move
@@ -329,8 +330,8 @@ def foothold_features(heights: np.ndarray, footholds: np.ndarray, f_dir: np.ndar
     terrain = z[np.arange(z.shape[0])[:, None, None], block[..., 0], block[..., 1]]
     f = np.asarray(f_dir, np.float32)
     k4 = np.linalg.norm(footholds - nominal_world_footholds()[None], axis=-1)
+    surface = devices.host_map(_resting_centres, [z, block]) - robot.FOOT_RADIUS
     with devices.on_host():
-        surface = np.asarray(_resting_centres(z, block)) - robot.FOOT_RADIUS
         on_surface = np.asarray(features.ring_features(surface, WORLD_CELL, f))
         on_terrain = np.asarray(features.ring_features(terrain, WORLD_CELL, f))
     return (np.concatenate([on_surface, k4[..., None]], axis=-1).astype(np.float32),
