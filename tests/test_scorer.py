@@ -71,22 +71,6 @@ def test_exclusions_unreachable_weak_unknown(maps):
     assert not none.found[0] and np.isinf(none.best_q[0])
 
 
-def test_a_negative_p_is_unknown_never_a_foothold(maps):
-    """P < 0 predicts a negative slippage: the surface extrapolates there, so the cell is
-    unknown, even where its Q would be the map's lowest."""
-    K, k4 = maps
-    genes = Genes(np.array([[POWER, POWER]]), np.zeros((1, 2)), np.array([[1.0, 0.0]]))
-    bounds = FeatureBounds(np.array([-0.1, 0.0]), np.array([0.1, 0.2]))
-    s = Scorer(DecisionSurface(genes, np.array([0.5, 1.0]), bounds), features=("k1", "k2"))  # P = 0.5 + K1n
-    p = 0.5 + 2 * (K[..., 0] + 0.1) / 0.2 - 1
-    assert (p < 0).any() and (p >= 0).any()
-    out = s.select(K[None], k4)
-    np.testing.assert_array_equal(out.verdict[0] == EXCLUSION["unknown"], p < 0)
-    q = p + 8.0 * k4
-    assert out.best_q[0] == pytest.approx(q[p >= 0].min()) and p[tuple(out.best_rc[0])] >= 0
-    assert q.min() < out.best_q[0]  # the lowest Q of the map was a negative P
-
-
 def test_batched_over_maps_and_legs_equals_single_calls(rng, maps):
     _, k4 = maps
     K = np.stack([rng.uniform(-0.09, 0.09, (2, 6, N, N)), rng.uniform(0.0, 0.2, (2, 6, N, N)),

@@ -158,8 +158,9 @@ def _expected(results: dict) -> dict:
 
 def _support(scorer, terrain) -> dict:
     """Where a scorer can judge the test terrain: the share of unknown cells over the whole
-    terrain and over a straight walk's local maps (outside the learned bounds, far from every
-    pf point, or P < 0), how often the map centre is chosen there, the lowest admissible P."""
+    terrain and over a straight walk's local maps (outside the learned bounds or far from every
+    pf point), how often the map centre is chosen there, the lowest admissible P (below zero: a
+    negative slippage predicted)."""
     from foothold import score
 
     whole = score.terrain_unknown_fraction(scorer, terrain)
@@ -208,8 +209,8 @@ def report_markdown(summary: dict, config: ReproduceConfig, root: Path) -> str:
     elif renders:
         lines += ["", "Renders (each condition's first run, chosen footholds green): "
                   + ", ".join(f"[{c}]({p})" for c, p in renders.items())]
-    lines += ["", "Where each scorer can judge the test terrain (unknown: outside the learned bounds, far "
-              "from every pf point, or P < 0):", "",
+    lines += ["", "Where each scorer can judge the test terrain (unknown: outside the learned bounds or far "
+              "from every pf point):", "",
               "| scorer | unknown cells, whole terrain | unknown cells, straight walk's local maps | "
               "map centre chosen | lowest admissible P |", "| --- | --- | --- | --- | --- |"]
     for name, r in summary["support"].items():

@@ -123,8 +123,7 @@ def assess_local_maps(surface: tuple, features, k4, reachable, *, k: float, q_th
     ``features`` (..., n, n, d) with K1, K2 in m and K3 in rad; ``k4`` (..., n, n) in m;
     ``reachable`` (..., n, n) bool. Broadcasts k4 / reachable over the leading axes. A cell is
     unknown outside the learned bounds and, with ``support`` (``Support.arrays()``), when its K
-    lies more than ``support_bins`` bins from every populated bin of learning, and where P < 0
-    (a negative slippage, which no foothold has)."""
+    lies more than ``support_bins`` bins from every populated bin of learning."""
     genes, coef, low, high = surface
     batch = features.shape[:-3]
     n_rows, n_cols = features.shape[-3:-1]
@@ -134,12 +133,10 @@ def assess_local_maps(surface: tuple, features, k4, reachable, *, k: float, q_th
     if support is not None:
         inside = inside & (support_distance(support, features) <= support_bins)
     finite = jnp.isfinite(q) & jnp.all(jnp.isfinite(features), axis=-1)
-    # P < 0 predicts a negative slippage: the surface is extrapolating there, so it cannot judge
-    plausible = p >= 0
     reachable = jnp.broadcast_to(reachable, q.shape)
     verdict = jnp.where(
         ~reachable, EXCLUSION["unreachable"],
-        jnp.where(~(inside & finite & plausible), EXCLUSION["unknown"],
+        jnp.where(~(inside & finite), EXCLUSION["unknown"],
                   jnp.where(p > q_threshold, EXCLUSION["weak"], EXCLUSION["ok"])),
     ).astype(jnp.int8)
     q = jnp.where(finite, q, jnp.inf)
