@@ -8,6 +8,9 @@ each puts ``src`` on ``sys.path`` before importing this module, which sits besid
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 from foothold import bench, bench_stages, devices, robot, trials
@@ -29,6 +32,18 @@ def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
     angle = np.radians(45.0 * rng.integers(0, 8, n_trials))
     directions = np.stack([np.cos(angle), np.sin(angle)], axis=1)
     return variants, trials.primitive_batch(variants, offsets, directions)
+
+
+def write_acceptance(report: dict, name: str, out=None, *, meta_key: str = "metadata") -> Path:
+    """Writes ``report`` to ``out`` (default ``benchmarks/acceptance/<name>.json``), prints it
+    without its run metadata (``meta_key``) and says where it went."""
+    from foothold.runs import atomic_write_json
+
+    out = Path(out or Path(__file__).resolve().parent / "acceptance" / f"{name}.json")
+    atomic_write_json(out, report)
+    print(json.dumps({k: v for k, v in report.items() if k != meta_key}, indent=1))
+    print(f"wrote {out}")
+    return out
 
 
 def device_name(backend: str) -> str:

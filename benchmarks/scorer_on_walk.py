@@ -8,7 +8,7 @@ own condition what it chose (K4: distance to the expected foothold; slippage med
 It also sets the walk's slippage on convex, flat and concave cells beside the stance trials' of
 the run's primitive sweep: the scale the primitive-trained scorers learned.
 
-    PYTHONPATH=src python benchmarks/scorer_on_walk.py runs/NAME
+    python benchmarks/scorer_on_walk.py runs/NAME
 
 Writes benchmarks/acceptance/scorer_on_walk_<NAME>.json and prints it.
 """
@@ -16,17 +16,19 @@ Writes benchmarks/acceptance/scorer_on_walk_<NAME>.json and prints it.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import spearmanr
 
-from foothold import dataset
-from foothold.runs import atomic_write_json, run_metadata
-from foothold.scorer import Scorer
-from foothold.status import STATUS
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from _common import write_acceptance  # noqa: E402
+from foothold import dataset  # noqa: E402
+from foothold.runs import run_metadata  # noqa: E402
+from foothold.scorer import Scorer  # noqa: E402
+from foothold.status import STATUS  # noqa: E402
 
 CLASS_K1 = 0.005  # m: |K1| above this is concave / convex, as in slippage_by_class.py
 
@@ -91,10 +93,7 @@ def main(argv=None) -> int:
     run = Path(args.run)
     result = analyse(run)
     result["meta"] = run_metadata()
-    out = Path(args.out or Path(__file__).parent / "acceptance" / f"scorer_on_walk_{run.name}.json")
-    atomic_write_json(out, result)
-    print(json.dumps({k: v for k, v in result.items() if k != "meta"}, indent=1))
-    print(f"-> {out}")
+    write_acceptance(result, f"scorer_on_walk_{run.name}", args.out, meta_key="meta")
     return 0
 
 

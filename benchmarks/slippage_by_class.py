@@ -12,7 +12,6 @@ Writes benchmarks/acceptance/slippage_by_class_<run name>.json.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -21,10 +20,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from _common import classify  # noqa: E402
+from _common import classify, write_acceptance  # noqa: E402
 
 from foothold import dataset  # noqa: E402
-from foothold.runs import atomic_write_json, run_metadata  # noqa: E402
+from foothold.runs import run_metadata  # noqa: E402
 from foothold.scorer import FEATURES  # noqa: E402
 from foothold.status import STATUS  # noqa: E402
 
@@ -55,10 +54,7 @@ def main(argv=None) -> int:
               "metadata": run_metadata()}
     p90 = {c: v["p90"] for c, v in report["by_class"].items()}
     report["p90_order_holds"] = bool(min(p90["peak/edge"], p90["slope away"]) > max(p90["hole"], p90["flat"]))
-    out = args.out or Path(__file__).resolve().parent / "acceptance" / f"slippage_by_class_{Path(args.data).name}.json"
-    atomic_write_json(out, report)
-    print(json.dumps({k: v for k, v in report.items() if k != "metadata"}, indent=1))
-    print(f"wrote {out}")
+    write_acceptance(report, f"slippage_by_class_{Path(args.data).name}", args.out)
     return 0
 
 

@@ -4,6 +4,7 @@ fixture from its file), and the scripts' refusal of a bad --set before any work.
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -63,3 +64,12 @@ def test_classify_by_features(bench_common):
         "flat", "hole", "deep depression", "peak/edge", "slope away", "slope into"]]
     assert bench_common.classify(None, result, split_deep=False)[0, 2] == "hole"
     assert bench_common.device_name("c").startswith("cpu-")
+
+
+def test_acceptance_reports_are_written_and_printed_without_their_metadata(bench_common, tmp_path, capsys):
+    out = bench_common.write_acceptance({"rho": 0.98, "meta": {"host": "x"}}, "ignored", tmp_path / "r.json",
+                                        meta_key="meta")
+    assert out == tmp_path / "r.json"
+    assert json.loads(out.read_text()) == {"rho": 0.98, "meta": {"host": "x"}}
+    printed = capsys.readouterr().out
+    assert '"rho": 0.98' in printed and "host" not in printed and f"wrote {out}" in printed
