@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -26,6 +26,13 @@ def field_error(error: type[Exception], field: str, message: str) -> Exception:
     exc = error(f"{field} {message}")
     exc.field = field  # type: ignore[attr-defined]
     return exc
+
+
+def choose(registry: Mapping[str, Any], name: Any, *, error: type[Exception], what: str = "preset") -> Any:
+    """``registry[name]``, or ``error`` naming the unknown ``what`` and the names there are."""
+    if not isinstance(name, str) or name not in registry:
+        raise error(f"unknown {what} {name!r}; choose one of {sorted(registry)}")
+    return registry[name]
 
 
 def _is_integer(value: Any) -> bool:

@@ -98,10 +98,7 @@ PRESETS: dict[str, SweepConfig] = {
 
 
 def preset(name: str) -> SweepConfig:
-    try:
-        return PRESETS[name]
-    except KeyError:
-        raise SweepConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+    return bounds.choose(PRESETS, name, error=SweepConfigError)
 
 
 class SweepPlan(NamedTuple):
@@ -309,7 +306,7 @@ def _finish_shard(out: Path, shard: _Shard, plan: SweepPlan, config: SweepConfig
     # neighbouring shards' (the host plans shard k + 1 while the devices run shard k)
     timing = {"seconds": round(seconds, 3), "trials": config.shard_trials,
               "env_steps": int(result.steps_simulated), "process": group.process_id}
-    return record, dataset.update_manifest(out, sweep_folder.with_shard(config, record, timing))
+    return record, dataset.update_manifest(out, dataset.with_shard(record, timing, config.n_shards))
 
 
 @runs.locked_stage

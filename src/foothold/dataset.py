@@ -308,6 +308,43 @@ def _write_revision(run_dir, manifest: dict[str, Any], revision: runs.Revision) 
     return manifest
 
 
+def resume_check(config_hash: str, engine: str, *,
+                 old_engine: Callable[[Mapping[str, Any]], Any] = lambda old: old.get("engine")
+                 ) -> Callable[[Path], None]:
+    """``runs.prepare_run``'s check of a dataset folder to resume, run under its lock before
+    anything is written: its manifest (if any) is readable and comes from this config hash and
+    engine (``old_engine(manifest)``: the engine an older manifest says it ran on)."""
+    def check(out: Path) -> None:
+        if not (Path(out) / MANIFEST_NAME).exists():
+            return
+        old = read_manifest(out)
+        if old.get("config_hash") != config_hash:
+            raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {config_hash}")
+        if old_engine(old) != engine:
+            raise runs.RunError(f"{out}: its shards came from engine {old_engine(old)!r}, this run uses "
+                                f"{engine!r}; start a new folder")
+
+    return check
+
+
+def with_counts(manifest: dict[str, Any], n_shards: int, kind: str = "primitive_sweep") -> dict[str, Any]:
+    """``manifest`` with its counts and completeness recomputed from its shard records."""
+    manifest["counts"] = summarise_counts(manifest["shards"], kind)
+    manifest["complete"] = len(manifest["shards"]) == n_shards
+    return manifest
+
+
+def with_shard(record: ShardRecord, timing: Mapping[str, Any], n_shards: int, kind: str = "primitive_sweep"):
+    """The manifest change (:func:`update_manifest`) that lists one new shard and its timing."""
+    def change(manifest: dict[str, Any]) -> dict[str, Any]:
+        others = [r for r in manifest["shards"] if r["index"] != record.index]
+        manifest["shards"] = sorted([*others, record._asdict()], key=lambda r: r["index"])
+        manifest["timing"] = {**manifest.get("timing", {}), record.name: dict(timing)}
+        return with_counts(manifest, n_shards, kind)
+
+    return change
+
+
 def update_manifest(run_dir: str | os.PathLike,
                     change: Callable[[dict[str, Any]], dict[str, Any]]) -> dict[str, Any]:
     """Read-modify-write of ``manifest.json``: reads it from disk, applies ``change`` and writes

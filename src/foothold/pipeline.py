@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from foothold import runs
-from foothold.evolve import EvolveConfig
+from foothold import bounds, runs
+from foothold.evolve import QUICK_EVOLVE, EvolveConfig
 from foothold.scorer import FEATURES, check_features
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -61,8 +61,7 @@ def presets() -> dict[str, PipelineConfig]:
         # 32 trials and a small EA: its time on a 2-core CPU is in the README.
         "quick": PipelineConfig(
             sweep="quick",
-            evolve=EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6),
-                                refine_steps=100, bins=8, min_count=2),
+            evolve=QUICK_EVOLVE,
         ),
         # The paper's scale: 5,600 trials, population 256, m chosen among 4..12.
         "paper": PipelineConfig(sweep="paper", evolve=EvolveConfig()),
@@ -71,10 +70,7 @@ def presets() -> dict[str, PipelineConfig]:
 
 
 def preset(name: str) -> PipelineConfig:
-    registry = presets()
-    if name not in registry:
-        raise PipelineError(f"unknown preset {name!r}; choose one of {sorted(registry)}")
-    return registry[name]
+    return bounds.choose(presets(), name, error=PipelineError)
 
 
 @runs.locked_stage

@@ -19,8 +19,8 @@ import json
 import time
 from pathlib import Path
 
-from foothold import collect, experiments, gait, runs, sim, walk, walkdata
-from foothold.evolve import EvolveConfig
+from foothold import bounds, collect, experiments, gait, runs, sim, walk, walkdata
+from foothold.evolve import QUICK_EVOLVE, EvolveConfig
 
 CONDITIONS = ("flat", "random", "walk_k123", "prim_k12", "prim_k123")
 FITS = {"walk_k123": ("walkdata", ("k1", "k2", "k3")), "prim_k12": ("sweep", ("k1", "k2")),
@@ -71,8 +71,7 @@ def presets() -> dict[str, ReproduceConfig]:
             sweep=collect.SweepConfig(directions_deg=(0.0, 180.0), repeats=1, shard_trials=280),
             walk_data=walkdata.WalkDataConfig(walk=dataclasses.replace(quick_walk, seed=1), runs=4,
                                              runs_per_shard=4, terrain_seed=1),
-            evolve=EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6),
-                                refine_steps=100, bins=8, min_count=2),
+            evolve=QUICK_EVOLVE,
             experiment=experiments.ExperimentConfig(walk=quick_walk, terrain_seed=0, runs=3),
             render_frames=24),
         # the paper: 5,600 trials, 8 square walks of 350 steps, the full EA, the 350-step square
@@ -84,10 +83,7 @@ def presets() -> dict[str, ReproduceConfig]:
 
 
 def preset(name: str) -> ReproduceConfig:
-    registry = presets()
-    if name not in registry:
-        raise ReproduceError(f"unknown preset {name!r}; choose one of {sorted(registry)}")
-    return registry[name]
+    return bounds.choose(presets(), name, error=ReproduceError)
 
 
 @runs.locked_stage

@@ -81,40 +81,12 @@ def kept_records(out: Path, manifest: dict[str, Any], config: SweepConfig) -> li
 
 
 def resumable(config: SweepConfig) -> Callable[[Path], None]:
-    """prepare_run's check of a folder to resume: its manifest (if any) is readable and comes
-    from this config and engine."""
-    config_hash, engine = runs.config_hash(config), sim.engine(config.trial.backend)
+    """prepare_run's check of a sweep folder to resume (``dataset.resume_check``); manifests
+    older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not."""
+    def old_engine(old) -> str:
+        return old.get("engine", sim.engine("c") if old.get("backend") == "c" else "mjx-jax (stock collider)")
 
-    def check(out: Path) -> None:
-        if not (out / dataset.MANIFEST_NAME).exists():
-            return
-        old = dataset.read_manifest(out)
-        if old.get("config_hash") != config_hash:
-            raise runs.RunError(f"{out}: manifest config hash {old.get('config_hash')} != {config_hash}")
-        # manifests older than the engine field: MuJoCo C data are unchanged, MJX-JAX data are not
-        old_engine = old.get("engine", sim.engine("c") if old.get("backend") == "c" else "mjx-jax (stock collider)")
-        if old_engine != engine:
-            raise runs.RunError(f"{out}: its shards came from engine {old_engine!r}, this run uses "
-                                f"{engine!r}; start a new sweep folder")
-
-    return check
-
-
-def with_shard(config: SweepConfig, record: dataset.ShardRecord, timing: dict[str, Any]):
-    """The manifest change that lists one new shard (dataset.update_manifest)."""
-    def change(manifest: dict[str, Any]) -> dict[str, Any]:
-        others = [r for r in manifest["shards"] if r["index"] != record.index]
-        manifest["shards"] = sorted([*others, record._asdict()], key=lambda r: r["index"])
-        manifest["timing"] = {**manifest.get("timing", {}), record.name: timing}
-        return with_counts(config, manifest)
-
-    return change
-
-
-def with_counts(config: SweepConfig, manifest: dict[str, Any]) -> dict[str, Any]:
-    manifest["counts"] = dataset.summarise_counts(manifest["shards"])
-    manifest["complete"] = len(manifest["shards"]) == config.n_shards
-    return manifest
+    return dataset.resume_check(runs.config_hash(config), sim.engine(config.trial.backend), old_engine=old_engine)
 
 
 def physics_mesh(config: SweepConfig) -> dict[str, Any]:
@@ -163,7 +135,7 @@ def open_folder(out, config: SweepConfig, group: devices.ProcessGroup, *, resume
                 kept = {r["name"] for r in manifest["shards"]}
                 old_timing = old.get("timing") if isinstance(old.get("timing"), dict) else {}
                 manifest["timing"] = {k: v for k, v in old_timing.items() if k in kept}
-            dataset.write_manifest(out, with_counts(config, manifest))
+            dataset.write_manifest(out, dataset.with_counts(manifest, config.n_shards))
             if group.distributed:
                 runs.RunLock.of(out).share()
         except BaseException as exc:

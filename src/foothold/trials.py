@@ -246,6 +246,7 @@ class TrialPlan(NamedTuple):
     reachable: np.ndarray  # (B, 6) IK flag over the whole trial
     marks: tuple[int, int, int, int]  # steps: start B, end B, start A, end A
     f: np.ndarray  # (B, 6, 3) m
+    foot_z: np.ndarray  # (B, 6) m: each foot's centre resting on its cell (resting_heights)
 
 
 def _smooth(u):
@@ -313,7 +314,7 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     # of A: from the end of its reload to the end. Not from the touchdown itself: the servos
     # still lag the swing there (3.9 mm median foot motion on flat ground after touchdown).
     marks = (start["lift_a"] - 1, start["lower_a"] - 1, start["lift_b"] - 1, n_steps - 1)
-    return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=marks, f=f)
+    return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=marks, f=f, foot_z=foot_z)
 
 
 _BLOCK = np.array([(0, 0)] + list(features.RING_OFFSETS), np.int32)  # a cell and its 8 neighbours
@@ -412,7 +413,7 @@ def finish_trials(pending: PendingTrials) -> TrialResult:
     f_norm = np.linalg.norm(plan.f, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         slippage = np.where(f_norm > 0, sliding / f_norm, np.nan)
-    target = np.concatenate([batch.footholds, resting_heights(batch.heights, batch.footholds)[..., None]], axis=-1)
+    target = np.concatenate([batch.footholds, plan.foot_z[..., None]], axis=-1)
     rest_offset = np.linalg.norm(p_start - target, axis=-1)
 
     finite = rec.finite & np.all(np.isfinite(rec.feet), axis=(1, 2, 3))

@@ -123,13 +123,12 @@ def collect_walk(config: WalkDataConfig, out: str | os.PathLike, *, resume: bool
     terrain = experiments.test_terrain(exp)  # the training terrain: seeded by config.terrain_seed
     starts = experiments.run_starts(exp, config.runs, config.walk.seed)
     cmds = experiments.check_fits(exp, terrain, starts)
-    out = runs.prepare_run(out, config, kind="walkdata", resume=resume, refuse_rerun=True)
+    out = runs.prepare_run(out, config, kind="walkdata", resume=resume, refuse_rerun=True,
+                           check=dataset.resume_check(runs.config_hash(config), sim.engine(name)))
     manifest = _manifest(config, json.loads((out / "meta.json").read_text()))
     if resume and (out / dataset.MANIFEST_NAME).exists():
-        old = dataset.read_manifest(out)
-        if old.get("config_hash") != manifest["config_hash"] or old.get("engine") != manifest["engine"]:
-            raise runs.RunError(f"{out}: its shards come from another config or engine; start a new folder")
-        manifest["shards"] = _kept_records(out, old, config)
+        manifest["shards"] = _kept_records(out, dataset.read_manifest(out), config)
+    dataset.write_manifest(out, dataset.with_counts(manifest, config.n_shards, "walk"))
     done = {int(r["index"]) for r in manifest["shards"]}
     prepared = walk.prepare_terrain(terrain)
     from tqdm.auto import tqdm
@@ -148,16 +147,9 @@ def collect_walk(config: WalkDataConfig, out: str | os.PathLike, *, resume: bool
             seconds = time.perf_counter() - tic
             rows = walk_sim.stances(walks, config.walk)
             record = dataset.write_shard(out, index, shard_arrays(rows, run_index, valid, prepared), kind="walk")
-            manifest["shards"] = sorted([*manifest["shards"], record._asdict()], key=lambda r: r["index"])
-            manifest["timing"][record.name] = {"seconds": round(seconds, 3), "walkers": n,
-                                               "env_steps": int(walks.env_steps)}
-            manifest["counts"] = dataset.summarise_counts(manifest["shards"], "walk")
-            manifest["complete"] = len(manifest["shards"]) == config.n_shards
-            dataset.write_manifest(out, manifest)
+            timing = {"seconds": round(seconds, 3), "walkers": n, "env_steps": int(walks.env_steps)}
+            manifest = dataset.update_manifest(out, dataset.with_shard(record, timing, config.n_shards, "walk"))
             bar.update(int(valid.sum()))
-    manifest["counts"] = dataset.summarise_counts(manifest["shards"], "walk")
-    manifest["complete"] = len(manifest["shards"]) == config.n_shards
-    dataset.write_manifest(out, manifest)
     if manifest["complete"]:
         from foothold import plots
 
