@@ -60,6 +60,22 @@ def test_every_stage_writes_its_folder_and_the_summary_holds_the_conditions(tiny
         assert (out / path).is_file() and (out / path).read_bytes()[:6] == b"GIF89a"
         assert f"[{condition}]({path})" in report
     assert "Where each scorer can judge the test terrain" in report
+    assert summary["backend"] == summary["walk_backend"] == "c" and "walks on `c`" in report
+
+
+def test_the_walks_can_run_on_another_engine_than_the_sweep():
+    paper = reproduce.preset("paper")
+    split = paper.with_backend("mjx", "c")
+    assert split.sweep.trial.backend == "mjx"
+    assert split.walk_data.walk.backend == split.experiment.walk.backend == "c"
+    same = paper.with_backend("c")
+    assert {same.sweep.trial.backend, same.walk_data.walk.backend, same.experiment.walk.backend} == {"c"}
+    # auto keeps each stage's own engine until the run resolves it; resolved leaves no auto
+    assert paper.with_backend("auto", "c").sweep.trial.backend == paper.sweep.trial.backend
+    resolved = paper.with_backend("auto", "c").resolved()
+    assert "auto" not in {resolved.sweep.trial.backend, resolved.walk_data.walk.backend,
+                          resolved.experiment.walk.backend}
+    assert resolved.experiment.walk.backend == "c"
 
 
 def test_bad_render_frames_are_refused():

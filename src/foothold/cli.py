@@ -540,6 +540,9 @@ def _add_reproduce(sub: argparse._SubParsersAction) -> None:
                         help="test terrain seed (the walking data use seed + 1; default the preset's)")
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
                         help="every stage's engine: auto = MJX on a GPU, MuJoCo C otherwise (default auto)")
+    parser.add_argument("--walk-backend", choices=BACKENDS, default=None,
+                        help="the walks' engine (walking data and experiments), default --backend's; a few "
+                             "walkers walk faster on MuJoCo C than on MJX, also on a GPU (docs/design/walking.md)")
     parser.add_argument("--render-frames", type=int, default=None,
                         help="frames of the GIF of each condition's first run (0: no renders; "
                              "default the preset's)")
@@ -554,7 +557,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     _headless_gl()
     from foothold import reproduce
 
-    config = reproduce.preset(args.preset).with_backend(args.backend)
+    config = reproduce.preset(args.preset).with_backend(args.backend, args.walk_backend)
     if args.terrain_seed is not None:
         config = config.with_terrain_seed(args.terrain_seed)
     if args.render_frames is not None:

@@ -120,11 +120,12 @@ def c_slip_velocity(sensordata: np.ndarray, layout: dict[str, np.ndarray], dt: f
                     held: Held | None = None) -> tuple[np.ndarray, Held]:
     """(B, T, n, 3) sliding velocities from MuJoCo C sensor data ``(B, T, nsensordata)``, and
     the hold's carry after them: pass it back to continue the same worlds' series."""
-    as32 = lambda k: jnp.asarray(sensordata[..., layout[k]], jnp.float32)  # noqa: E731
-    found = jnp.asarray(sensordata[..., layout["found"]] > 0)
+    # numpy in, one jitted call: no eager jnp operations per call (a walk makes one call per tick)
+    as32 = lambda k: np.asarray(sensordata[..., layout[k]], np.float32)  # noqa: E731
+    found = sensordata[..., layout["found"]] > 0
     if held is None:
         start = initial_hold(found.shape[2])
-        held = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (found.shape[0],) + x.shape), start)
+        held = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x), (found.shape[0],) + x.shape), start)
     out, held = _c_slip(found, -as32("normal"), as32("vel"), as32("angvel"), held, hold_steps(dt))
     return np.asarray(out, np.float64), held
 

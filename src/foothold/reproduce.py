@@ -48,13 +48,25 @@ class ReproduceConfig:
             raise ReproduceError("the walking data must come from another terrain than the test terrain "
                                  f"(both seed {self.experiment.terrain_seed})")
 
-    def with_backend(self, backend: str) -> "ReproduceConfig":
-        if backend == "auto":
-            return self
-        sweep = dataclasses.replace(self.sweep, trial=dataclasses.replace(self.sweep.trial, backend=backend))
-        data = dataclasses.replace(self.walk_data, walk=dataclasses.replace(self.walk_data.walk, backend=backend))
-        exp = dataclasses.replace(self.experiment, walk=dataclasses.replace(self.experiment.walk, backend=backend))
+    def with_backend(self, backend: str, walk_backend: str | None = None) -> "ReproduceConfig":
+        """Every stage on ``backend``, or the walks (walking data and experiments) on
+        ``walk_backend`` when it is given; ``auto`` keeps what the config says."""
+        walk_backend = backend if walk_backend is None else walk_backend
+        sweep, data, exp = self.sweep, self.walk_data, self.experiment
+        if backend != "auto":
+            sweep = dataclasses.replace(sweep, trial=dataclasses.replace(sweep.trial, backend=backend))
+        if walk_backend != "auto":
+            data = dataclasses.replace(data, walk=dataclasses.replace(data.walk, backend=walk_backend))
+            exp = dataclasses.replace(exp, walk=dataclasses.replace(exp.walk, backend=walk_backend))
         return dataclasses.replace(self, sweep=sweep, walk_data=data, experiment=exp)
+
+    def resolved(self) -> "ReproduceConfig":
+        """Each stage's ``auto`` engine made explicit (MJX on a GPU, MuJoCo C otherwise)."""
+        walk_of = lambda c: dataclasses.replace(c, walk=dataclasses.replace(  # noqa: E731
+            c.walk, backend=sim.resolve_backend(c.walk.backend)))
+        trial = dataclasses.replace(self.sweep.trial, backend=sim.resolve_backend(self.sweep.trial.backend))
+        return dataclasses.replace(self, sweep=dataclasses.replace(self.sweep, trial=trial),
+                                   walk_data=walk_of(self.walk_data), experiment=walk_of(self.experiment))
 
     def with_terrain_seed(self, seed: int) -> "ReproduceConfig":
         """Test terrain ``seed``; the walking data then come from ``seed + 1``."""
@@ -93,7 +105,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
     from foothold.scorer import Scorer
 
     collect.request_deterministic_xla()
-    config = config.with_backend(sim.resolve_backend(config.experiment.walk.backend))  # recorded resolved
+    config = config.resolved()  # recorded resolved
     test = experiments.test_terrain(config.experiment)
     experiments.check_fits(config.experiment, test)  # before any stage runs
     root = runs.prepare_run(out, config, kind="reproduce", resume=True)
@@ -130,7 +142,8 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
         "support": support,
         "test_terrain_seed": config.experiment.terrain_seed,
         "walking_data_terrain_seed": config.walk_data.terrain_seed,
-        "backend": config.experiment.walk.backend,
+        "backend": config.sweep.trial.backend,
+        "walk_backend": config.experiment.walk.backend,
         "seconds": seconds,
         "walk_env_steps_per_s": results["env_steps_per_s"],
         "renders": renders,
@@ -189,8 +202,8 @@ def report_markdown(summary: dict, config: ReproduceConfig, root: Path) -> str:
              f"Test terrain: rough mock-up seed {summary['test_terrain_seed']} "
              f"({config.experiment.terrain_size[0]} m × {config.experiment.terrain_size[1]} m); walking data "
              f"from seed {summary['walking_data_terrain_seed']}; {config.experiment.runs} runs per condition, "
-             f"{config.experiment.walk.steps} steps, path `{config.experiment.walk.path}`, backend "
-             f"`{summary['backend']}`.", "",
+             f"{config.experiment.walk.steps} steps, path `{config.experiment.walk.path}`; sweep on "
+             f"`{summary['backend']}`, walks on `{summary.get('walk_backend', summary['backend'])}`.", "",
              "![Fig. 9](experiments/fig9_accumulated_slippage.png)", "",
              "![Fig. 10](experiments/fig10_trunk_paths.png)", "",
              "| condition | accumulated slippage (mean ± std) | sliding, m (mean ± std) | median slippage per stance | mean K4, mm | unreachable stances | runs that fell |",

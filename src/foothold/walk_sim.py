@@ -92,11 +92,52 @@ def run(batch: Batch, config: walk.WalkConfig, scorers: Sequence = (), *, progre
 # --- MJX ---------------------------------------------------------------------------------------
 
 def _run_mjx(prepared, batch, config, scorers, impl) -> Walks:
+    model, hfield, state0, qpos0, centres, meta, commands, commands_next = prepared
+    # walkers split over the local devices (foothold.devices), padded with copies of the last one
+    mesh = devices.batch_mesh()
+    sharding = devices.batch_sharding(mesh)
+    n_walkers, n_steps = commands.shape[:2]
+    size = devices.device_batch(n_walkers, mesh.size, jax.default_backend()) * mesh.size
+    pad = devices.pad_index(0, size, n_walkers)
+    go = _mjx_program(model, meta, batch, config, scorers, impl, mesh)
+    inputs = (hfield, centres, state0, np.asarray(qpos0, np.float32), commands, commands_next,
+              np.asarray(batch.choices, np.int32))
+    out = go(*jax.tree_util.tree_map(lambda x: jax.device_put(x[pad], sharding), inputs))
+    rec, slide, path, poses, up, finite = jax.tree_util.tree_map(lambda x: x[:n_walkers], out)
+    cs, ticks = config.gait.control_steps, config.ticks_per_step
+    return _walks(rec, slide, path, poses, up, np.cumprod(np.asarray(finite), axis=1).astype(bool),
+                  n_walkers * (config.settle_ticks + n_steps * ticks) * cs)
+
+
+# one jitted walk program per terrain grid, walk config, scorers, engine and mesh: a later batch
+# with the same ones (of any size) runs without tracing the program again
+_PROGRAMS: dict = {}
+_PROGRAMS_KEPT = 4
+
+
+def _mjx_program(model, meta, batch, config, scorers, impl, mesh):
+    import hashlib
+
+    from foothold import runs
+
+    digest = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(scorers):
+        leaf = np.asarray(leaf)
+        digest.update(f"{leaf.dtype}{leaf.shape}".encode() + leaf.tobytes())
+    key = (batch.terrains[0].shape, float(meta[1]), tuple(map(float, meta[0])), walk.z_range(batch.terrains),
+           runs.config_hash(config), impl, digest.hexdigest(), devices.mesh_key(mesh))
+    if key not in _PROGRAMS:
+        while len(_PROGRAMS) >= _PROGRAMS_KEPT:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        _PROGRAMS[key] = _build_mjx_program(model, meta, config, scorers, impl, mesh)
+    return _PROGRAMS[key]
+
+
+def _build_mjx_program(model, meta, config, scorers, impl, mesh):
     from mujoco import mjx
 
     from foothold import mjx_collision
 
-    model, hfield, state0, qpos0, centres, meta, commands, commands_next = prepared
     cs, ticks, dt = config.gait.control_steps, config.ticks_per_step, config.dt
     hot = copy.copy(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
@@ -154,25 +195,12 @@ def _run_mjx(prepared, batch, config, scorers, impl) -> Walks:
         return out
 
     batched = jax.vmap(one, in_axes=(in_axes, 0, 0, 0, 0, 0, 0))
-    # walkers split over the local devices (foothold.devices), padded with copies of the last one
-    mesh = devices.batch_mesh()
-    sharding = devices.batch_sharding(mesh)
-    n_walkers, n_steps = commands.shape[:2]
-    size = devices.device_batch(n_walkers, mesh.size, jax.default_backend()) * mesh.size
-    pad = devices.pad_index(0, size, n_walkers)
 
     def go(hfield_data, *args):
         with scope():  # MJX reads its collider table while tracing
             return batched(mx.replace(hfield_data=hfield_data), *args)
 
-    go = devices.batch_map(go, mesh)
-
-    inputs = (hfield, centres, state0, np.asarray(qpos0, np.float32), commands, commands_next,
-              np.asarray(batch.choices, np.int32))
-    out = go(*jax.tree_util.tree_map(lambda x: jax.device_put(x[pad], sharding), inputs))
-    rec, slide, path, poses, up, finite = jax.tree_util.tree_map(lambda x: x[:n_walkers], out)
-    return _walks(rec, slide, path, poses, up, np.cumprod(np.asarray(finite), axis=1).astype(bool),
-                  n_walkers * (config.settle_ticks + n_steps * ticks) * cs)
+    return devices.batch_map(go, mesh)
 
 
 def _walks(rec, slide, path, qpos, up, finite, env_steps) -> Walks:
@@ -185,10 +213,21 @@ def _walks(rec, slide, path, qpos, up, finite, env_steps) -> Walks:
 # --- MuJoCo C ----------------------------------------------------------------------------------
 
 def _run_c(prepared, batch, config, scorers, progress) -> Walks:
+    model, hfield, state, qpos0, centres, meta, commands, commands_next = prepared
+    # the controller runs on the host's CPU beside the engine: on a GPU machine each tick's few
+    # hundred numbers would otherwise cross to the device and back (walking.md, "Walks on a GPU machine")
+    state, centres, commands, commands_next = jax.device_put((state, centres, commands, commands_next),
+                                                             devices.host_device())
+    with devices.on_host():
+        return _run_c_host(model, hfield, state, qpos0, centres, meta, commands, commands_next, batch, config,
+                           scorers, progress)
+
+
+def _run_c_host(model, hfield, state, qpos0, centres, meta, commands, commands_next, batch, config, scorers,
+                progress) -> Walks:
     from mujoco import rollout
     from tqdm.auto import tqdm
 
-    model, hfield, state, qpos0, centres, meta, commands, commands_next = prepared
     cs, ticks, dt = config.gait.control_steps, config.ticks_per_step, config.dt
     n_walkers, n_steps = commands.shape[:2]
     models = []
@@ -246,7 +285,7 @@ def _run_c(prepared, batch, config, scorers, progress) -> Walks:
             up = np.ones(n_walkers)
             tick_qpos = []
             for i in range(ticks):
-                measured = jnp.asarray(np.nan_to_num(qpos[:, :7]), jnp.float32)
+                measured = np.nan_to_num(qpos[:, :7]).astype(np.float32)
                 state, ctrl = track(state, measured[:, :3], measured[:, 3:7], (i + 1.0) / ticks)
                 qpos = advance(pool, ctrl, cs)
                 tick_qpos.append(qpos.copy())
