@@ -75,6 +75,29 @@ def test_each_world_has_its_own_terrain(model):
     np.testing.assert_allclose(rec.feet[1, 0, :, 2] - rec.feet[0, 0, :, 2], 0.02, atol=2e-4)
 
 
+def test_mujoco_c_recordings_do_not_depend_on_the_chunking(model):
+    """Chunks are simulated while the previous chunk's recording is made in a host thread: one
+    chunk, chunks of two and of one give the same physics bytes, in the worlds' order. The slides
+    come from one XLA call per chunk, which XLA:CPU vectorises by the chunk's size: they agree to
+    round-off (the quick sweep's shards are byte-identical at chunks of 64 and 128)."""
+    q = robot.stand_pose()
+    heights = np.zeros((5, 73, 73), np.float32)
+    heights[:, 30:45, 30:45] = np.linspace(0.0, 0.02, 5)[:, None, None]  # each world its own
+    qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT + 0.01, 1, 0, 0, 0, q], (5, 1))
+    qpos0[:, 2] += np.linspace(0.0, 0.02, 5)
+    ctrl = np.tile(q, (5, 120, 1)) + np.linspace(0.0, 0.2, 120)[None, :, None] * (np.arange(18) % 3 == 1)
+    args = (model, sim.hfield_batch(heights), qpos0, np.zeros((5, model.nv)), ctrl.astype(np.float32), (40, 119))
+    whole = sim._simulate_c(*args, chunk=5)
+    for chunk in (2, 1):
+        parts = sim._simulate_c(*args, chunk=chunk)
+        for name, a, b in zip(whole._fields, whole, parts):
+            if name.startswith("slide"):
+                np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-12, err_msg=f"{chunk} {name}")
+            else:
+                assert np.array_equal(a, b, equal_nan=True), (chunk, name)
+    assert np.abs(whole.slide_path).max() > 0  # the feet moved: the slides were recorded
+
+
 def test_hfield_batch_fixed_vertical_map():
     z = np.zeros((2, 5, 5), np.float32)
     z[1, 2, 2] = 0.03

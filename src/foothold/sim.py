@@ -257,55 +257,66 @@ def check_model_config(model: mujoco.MjModel, config: SimConfig) -> None:
 
 # --- MuJoCo C --------------------------------------------------------------------------------
 
-C_CHUNK = 128  # worlds per mujoco.rollout call: the MjModel copies and recordings of one call
+C_CHUNK = 64  # worlds per mujoco.rollout call: the MjModel copies and recordings of one call
 
 
 def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK) -> Recording:
+    """Chunk by chunk: while ``mujoco.rollout`` (which runs without the GIL) simulates chunk
+    k + 1, one host thread turns chunk k's recording into slides and marks, so only the last
+    chunk's host work is not hidden behind the engine (docs/design/physics.md §6)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from mujoco import rollout
 
     n_world, n_steps, _ = ctrl.shape
     nthread = os.cpu_count() or 1
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     spec_full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
-    nq = model.nq
     layout = contact.c_sensor_layout(model)
     marks_arr = np.asarray(marks)
     parts = []
-    for start in _chunks(n_world, chunk, "MuJoCo C rollout"):
-        stop = min(start + chunk, n_world)
-        models, states = [], []
-        for w in range(start, stop):
-            m = _copy_model(model)
-            m.hfield_data[:] = hfield[w]
-            models.append(m)
-            d = datas[0]
-            mujoco.mj_resetData(m, d)
-            d.qpos[:], d.qvel[:] = qpos0[w], qvel0[w]
-            state = np.empty(mujoco.mj_stateSize(m, spec_full))
-            mujoco.mj_getState(m, d, state, spec_full)
-            states.append(state)
-        # every world starts with a cold solver (as mj_resetData leaves it): the thread's MjData
-        # would otherwise carry the last world's warmstart into the next one
-        state, sensordata = rollout.rollout(models, datas, np.array(states),
-                                            ctrl[start:stop].astype(np.float64),
-                                            initial_warmstart=np.zeros((stop - start, model.nv)))
-        qpos = state[:, :, 1:1 + nq]  # FULLPHYSICS starts with time, then qpos
-        finite = np.all(np.isfinite(state), axis=(1, 2))
-        trunk_z = qpos[:, :, 2]
-        upright = _upright(qpos[:, :, 3:7])
-        slide, slide_path = _cumulative_slide(
-            contact.c_slip_velocity(sensordata, layout, model.opt.timestep)[0], model.opt.timestep)
-        parts.append(Recording(
-            feet=sensordata[:, marks_arr][:, :, layout["pos"]],
-            slide=slide[:, marks_arr],
-            slide_path=slide_path[:, marks_arr],
-            trunk_pos=qpos[:, marks_arr, 0:3],
-            trunk_quat=qpos[:, marks_arr, 3:7],
-            min_trunk_z=np.where(finite, trunk_z.min(axis=1), np.nan),
-            min_upright=np.where(finite, upright.min(axis=1), np.nan),
-            finite=finite,
-        ))
+    with ThreadPoolExecutor(1) as post:
+        for start in _chunks(n_world, chunk, "MuJoCo C rollout"):
+            stop = min(start + chunk, n_world)
+            models, states = [], []
+            for w in range(start, stop):
+                m = _copy_model(model)
+                m.hfield_data[:] = hfield[w]
+                models.append(m)
+                d = datas[0]
+                mujoco.mj_resetData(m, d)
+                d.qpos[:], d.qvel[:] = qpos0[w], qvel0[w]
+                state = np.empty(mujoco.mj_stateSize(m, spec_full))
+                mujoco.mj_getState(m, d, state, spec_full)
+                states.append(state)
+            # every world starts with a cold solver (as mj_resetData leaves it): the thread's MjData
+            # would otherwise carry the last world's warmstart into the next one
+            state, sensordata = rollout.rollout(models, datas, np.array(states),
+                                                ctrl[start:stop].astype(np.float64),
+                                                initial_warmstart=np.zeros((stop - start, model.nv)))
+            parts.append(post.submit(_c_recording, state, sensordata, model, layout, marks_arr))
+        parts = [p.result() for p in parts]
     return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+
+
+def _c_recording(state, sensordata, model, layout, marks) -> Recording:
+    """One chunk's :class:`Recording` from ``mujoco.rollout``'s states and sensor data."""
+    qpos = state[:, :, 1:1 + model.nq]  # FULLPHYSICS starts with time, then qpos
+    finite = np.all(np.isfinite(state), axis=(1, 2))
+    trunk_z = qpos[:, :, 2]
+    upright = _upright(qpos[:, :, 3:7])
+    slide, slide_path = _cumulative_slide(
+        contact.c_slip_velocity(sensordata, layout, model.opt.timestep)[0], model.opt.timestep)
+    return Recording(
+        feet=sensordata[:, marks][:, :, layout["pos"]],
+        slide=slide[:, marks],
+        slide_path=slide_path[:, marks],
+        trunk_pos=qpos[:, marks, 0:3],
+        trunk_quat=qpos[:, marks, 3:7],
+        min_trunk_z=np.where(finite, trunk_z.min(axis=1), np.nan),
+        min_upright=np.where(finite, upright.min(axis=1), np.nan),
+        finite=finite,
+    )
 
 
 def _cumulative_slide(slip_velocity: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
