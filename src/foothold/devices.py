@@ -204,9 +204,9 @@ def on_host():
         yield
 
 
-# worlds per call of host_map: small enough that 16 host threads share a gpu-preset shard,
-# large enough that each call's dispatch is negligible against its work
-HOST_CHUNK = 256
+# worlds per call of host_map: small enough that the host's threads share a batch (16 threads a
+# gpu-preset shard, 2 threads a C batch of 256), large enough that each call's dispatch is negligible
+HOST_CHUNK = 128
 
 
 def host_map(fn, batched: Sequence[Any], *, chunk: int = HOST_CHUNK, workers: int | None = None):

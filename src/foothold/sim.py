@@ -261,42 +261,52 @@ C_CHUNK = 64  # worlds per mujoco.rollout call: the MjModel copies and recording
 
 
 def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK) -> Recording:
-    """Chunk by chunk: while ``mujoco.rollout`` (which runs without the GIL) simulates chunk
-    k + 1, one host thread turns chunk k's recording into slides and marks, so only the last
-    chunk's host work is not hidden behind the engine (docs/design/physics.md §6)."""
+    """Chunk by chunk: while ``mujoco.rollout`` (which runs without the GIL) simulates chunk k,
+    one host thread turns chunk k - 1's recording into slides and marks and builds chunk
+    k + 1's worlds, so only the first chunk's worlds and the last chunk's recording are not
+    hidden behind the engine (docs/design/physics.md §3)."""
     from concurrent.futures import ThreadPoolExecutor
 
     from mujoco import rollout
 
-    n_world, n_steps, _ = ctrl.shape
-    nthread = os.cpu_count() or 1
-    datas = [mujoco.MjData(model) for _ in range(nthread)]
-    spec_full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+    n_world = ctrl.shape[0]
+    datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
     layout = contact.c_sensor_layout(model)
     marks_arr = np.asarray(marks)
     parts = []
-    with ThreadPoolExecutor(1) as post:
+    with ThreadPoolExecutor(1) as host:
+        worlds = lambda a: host.submit(_c_worlds, model, hfield, qpos0, qvel0, a, min(a + chunk, n_world))  # noqa: E731
+        upcoming = worlds(0)
         for start in _chunks(n_world, chunk, "MuJoCo C rollout"):
             stop = min(start + chunk, n_world)
-            models, states = [], []
-            for w in range(start, stop):
-                m = _copy_model(model)
-                m.hfield_data[:] = hfield[w]
-                models.append(m)
-                d = datas[0]
-                mujoco.mj_resetData(m, d)
-                d.qpos[:], d.qvel[:] = qpos0[w], qvel0[w]
-                state = np.empty(mujoco.mj_stateSize(m, spec_full))
-                mujoco.mj_getState(m, d, state, spec_full)
-                states.append(state)
+            models, states = upcoming.result()
+            if stop < n_world:
+                upcoming = worlds(stop)
             # every world starts with a cold solver (as mj_resetData leaves it): the thread's MjData
             # would otherwise carry the last world's warmstart into the next one
-            state, sensordata = rollout.rollout(models, datas, np.array(states),
-                                                ctrl[start:stop].astype(np.float64),
+            state, sensordata = rollout.rollout(models, datas, states, ctrl[start:stop].astype(np.float64),
                                                 initial_warmstart=np.zeros((stop - start, model.nv)))
-            parts.append(post.submit(_c_recording, state, sensordata, model, layout, marks_arr))
+            parts.append(host.submit(_c_recording, state, sensordata, model, layout, marks_arr))
         parts = [p.result() for p in parts]
     return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+
+
+def _c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int) -> tuple[list, np.ndarray]:
+    """The MjModel copies (each with its world's terrain) and full-physics start states of
+    worlds ``start .. stop - 1``."""
+    spec_full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+    d = mujoco.MjData(model)
+    models, states = [], []
+    for w in range(start, stop):
+        m = _copy_model(model)
+        m.hfield_data[:] = hfield[w]
+        models.append(m)
+        mujoco.mj_resetData(m, d)
+        d.qpos[:], d.qvel[:] = qpos0[w], qvel0[w]
+        state = np.empty(mujoco.mj_stateSize(m, spec_full))
+        mujoco.mj_getState(m, d, state, spec_full)
+        states.append(state)
+    return models, np.array(states)
 
 
 def _c_recording(state, sensordata, model, layout, marks) -> Recording:
