@@ -139,10 +139,12 @@ def mjx_contact_slots(model, mjx_model, impl: str = "jax", legs=robot.LEGS) -> n
     from mujoco import mjx
     from mujoco.mjx._src import collision_driver
 
-    # the pairs are static, but MJX fills them in only when it collides: run its collision
-    # once, eagerly, with the collider table as it is now (it sets the contacts per pair)
-    data = collision_driver.collision(mjx_model, mjx.make_data(mjx_model, impl=impl))
-    geom = np.asarray(data._impl.contact.geom)
+    # the pairs are static, but MJX fills them in only when it collides: trace its collision
+    # once with the collider table as it is now (it sets the contacts per pair). Jitted, the
+    # geom ids fold to constants in a fraction of a second; run eagerly, the op-by-op dispatch
+    # took 7-8 s on the 2-core CPU, in every process that built an MJX sweep or walk
+    geom = jax.jit(lambda m: collision_driver.collision(m, mjx.make_data(m, impl=impl))._impl.contact.geom)
+    geom = np.asarray(geom(mjx_model))
     slots = []
     for leg in legs:
         rows = np.flatnonzero((geom == model.geom(f"{leg}_foot").id).any(axis=1))
