@@ -203,6 +203,11 @@ starts = np.array([[-0.2, 0.0, 0.0], [-0.2, 0.01, 0.0], [-0.2, -0.01, 0.0]])
 batch = walk_sim.Batch(terrains=(terrain,) * 3, choices=np.array([0, 1, 1]), starts=starts,
                        commands=np.repeat(cmds[None], 3, axis=0))
 w = walk_sim.run(batch, config, (), progress=False)
+first, = walk_sim._PROGRAMS.values()
+again = walk_sim.run(batch, config, (), progress=False)  # the kept program: no second trace or compile
+program, = walk_sim._PROGRAMS.values()
+assert program is first and program._cache_size() == 1, "the second walk traced its program again"
+assert np.array_equal(again.qpos, w.qpos)
 np.savez(sys.argv[1], **{k: v for k, v in w._asdict().items() if k != "env_steps"})
 """
 
@@ -210,7 +215,8 @@ np.savez(sys.argv[1], **{k: v for k, v in w._asdict().items() if k != "env_steps
 @pytest.mark.slow
 def test_mjx_walks_on_two_host_devices_agree_with_one(tmp_path):
     """Three walkers (nominal and random footholds) split over two host devices: the same
-    footholds, trunk poses within WALK_DEVICE_TOLERANCE of one device's."""
+    footholds, trunk poses within WALK_DEVICE_TOLERANCE of one device's; a second walk of the
+    same batch reuses the compiled program (walk_sim._mjx_program) and gives the same walk."""
     out = {}
     for n in (1, 2):
         out[n] = tmp_path / f"walk_{n}.npz"
