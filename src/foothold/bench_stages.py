@@ -150,19 +150,7 @@ def _bare_rollout(model, hfield, plan, qvel0) -> Callable[[], Any]:
     from foothold import sim
 
     n = plan.ctrl.shape[0]
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
-    models, states = [], []
-    data = mujoco.MjData(model)
-    for w in range(n):
-        m = sim._copy_model(model)
-        m.hfield_data[:] = hfield[w]
-        models.append(m)
-        mujoco.mj_resetData(m, data)
-        data.qpos[:], data.qvel[:] = plan.qpos0[w], qvel0[w]
-        state = np.empty(mujoco.mj_stateSize(m, spec))
-        mujoco.mj_getState(m, data, state, spec)
-        states.append(state)
-    states = np.array(states)
+    models, states = sim.c_worlds(model, hfield, plan.qpos0, qvel0, 0, n)
     datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
     ctrl = plan.ctrl.astype(np.float64)
     chunk = sim.C_CHUNK

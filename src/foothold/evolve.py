@@ -125,10 +125,10 @@ class EvolveConfig:
         check_int(self.seed, "seed", error=err, low=0, high=2**32 - 1)
 
 
-
 # A small EA for the quick presets of `foothold run` and `foothold reproduce` (a 2-core CPU)
 QUICK_EVOLVE = EvolveConfig(population=64, generations=50, chunk=25, n_genes=(4, 6), refine_steps=100,
                             bins=8, min_count=2)
+
 
 def check_fit_size(pf: PfPoints, config: EvolveConfig) -> None:
     """Refuses, before anything is compiled, candidate gene counts m that the pf points cannot

@@ -275,7 +275,7 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK) 
     marks_arr = np.asarray(marks)
     parts = []
     with ThreadPoolExecutor(1) as host:
-        worlds = lambda a: host.submit(_c_worlds, model, hfield, qpos0, qvel0, a, min(a + chunk, n_world))  # noqa: E731
+        worlds = lambda a: host.submit(c_worlds, model, hfield, qpos0, qvel0, a, min(a + chunk, n_world))  # noqa: E731
         upcoming = worlds(0)
         for start in _chunks(n_world, chunk, "MuJoCo C rollout"):
             stop = min(start + chunk, n_world)
@@ -291,7 +291,7 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK) 
     return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
 
 
-def _c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int) -> tuple[list, np.ndarray]:
+def c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int) -> tuple[list, np.ndarray]:
     """The MjModel copies (each with its world's terrain) and full-physics start states of
     worlds ``start .. stop - 1``."""
     spec_full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value

@@ -213,41 +213,21 @@ def _walks(rec, slide, path, qpos, up, finite, env_steps) -> Walks:
 # --- MuJoCo C ----------------------------------------------------------------------------------
 
 def _run_c(prepared, batch, config, scorers, progress) -> Walks:
-    model, hfield, state, qpos0, centres, meta, commands, commands_next = prepared
-    # the controller runs on the host's CPU beside the engine: on a GPU machine each tick's few
-    # hundred numbers would otherwise cross to the device and back (walking.md, "Walks on a GPU machine")
-    state, centres, commands, commands_next = jax.device_put((state, centres, commands, commands_next),
-                                                             devices.host_device())
-    with devices.on_host():
-        return _run_c_host(model, hfield, state, qpos0, centres, meta, commands, commands_next, batch, config,
-                           scorers, progress)
-
-
-def _run_c_host(model, hfield, state, qpos0, centres, meta, commands, commands_next, batch, config, scorers,
-                progress) -> Walks:
     from mujoco import rollout
     from tqdm.auto import tqdm
 
+    model, hfield, state, qpos0, centres, meta, commands, commands_next = prepared
+    # the controller runs on the host's CPU beside the engine (devices.on_host around the walk
+    # below): on a GPU machine each tick's few hundred numbers would otherwise cross to the
+    # device and back (walking.md, "Walks on a GPU machine")
+    state, centres, commands, commands_next = jax.device_put((state, centres, commands, commands_next),
+                                                             devices.host_device())
     cs, ticks, dt = config.gait.control_steps, config.ticks_per_step, config.dt
     n_walkers, n_steps = commands.shape[:2]
-    models = []
-    for w in range(n_walkers):
-        m = copy.copy(model)
-        m.hfield_data[:] = hfield[w]
-        models.append(m)
+    models, physics_state = sim.c_worlds(model, hfield, qpos0, np.zeros((n_walkers, model.nv)), 0, n_walkers)
     nthread = min(os.cpu_count() or 1, n_walkers)
     datas = [mujoco.MjData(model) for _ in range(nthread)]
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
     nq = model.nq
-    states = []
-    for w in range(n_walkers):
-        d = datas[0]
-        mujoco.mj_resetData(models[w], d)
-        d.qpos[:] = qpos0[w]
-        s = np.empty(mujoco.mj_stateSize(models[w], spec))
-        mujoco.mj_getState(models[w], d, s, spec)
-        states.append(s)
-    physics_state = np.array(states)
     layout = contact.c_sensor_layout(model)
     def plan_one(st, qpos, cmd, cmd_next, walker_centres, policy):
         return walk.plan_step(st, qpos[:3], qpos[3:7], qpos[7:], cmd, cmd_next, (walker_centres, meta), policy,
@@ -275,7 +255,7 @@ def _run_c_host(model, hfield, state, qpos0, centres, meta, commands, commands_n
         return qpos[:, -1]
 
     records, slides, paths, poses, ups, finites = [], [], [], [], [], []
-    with rollout.Rollout(nthread=nthread) as pool:
+    with rollout.Rollout(nthread=nthread) as pool, devices.on_host():
         qpos = advance(pool, state.ctrl, config.settle_ticks * cs) if config.settle_ticks else qpos0
         for k in tqdm(range(n_steps), desc="walk (MuJoCo C)", unit="step", disable=not progress, leave=False):
             qpos_j = jnp.asarray(np.nan_to_num(qpos), jnp.float32)
