@@ -375,6 +375,8 @@ def collect_primitives(
 
     from tqdm.auto import tqdm
 
+    if todo and run_batch is None:  # MJX-JAX: the program builds while the host plans the first shard
+        trials.prepare_trials(config.shard_trials, config.trial)
     start = _starter(run_batch)
     nonfinite_code = str(STATUS["nonfinite"])
     with tqdm(total=config.n_trials, initial=manifest["counts"]["trials"], unit="trial", desc="primitive sweep",

@@ -373,33 +373,84 @@ class PendingRecording:
         return self._result
 
 
+_MJX_THREAD: list = []  # the one thread that hands MJX-JAX programs to the devices (created on first use)
+
+
+def _mjx_thread():
+    """The process's MJX thread. A GPU rollout keeps the thread that launched it until the
+    devices are done (the solver's while loop is steered from the host), so programs are
+    launched from this thread, in order, and the caller's thread stays free to prepare the next
+    batch meanwhile (docs/design/physics.md §6)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not _MJX_THREAD:
+        _MJX_THREAD.append(ThreadPoolExecutor(1, thread_name_prefix="foothold-mjx"))
+    return _MJX_THREAD[0]
+
+
+def _mjx_chunk(n_world: int, collider: str, mesh) -> int:
+    """Worlds per program call of an ``n_world`` batch over ``mesh`` (see :func:`_simulate_mjx`)."""
+    import jax
+
+    from foothold import devices
+
+    return devices.device_batch(n_world, mesh.size, jax.default_backend(), MJX_CPU_CHUNK[collider]) * mesh.size
+
+
+def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[int, ...], config: SimConfig,
+                backend: str = "mjx"):
+    """Starts building the MJX program that :func:`simulate_async` will run for batches of
+    ``n_world`` worlds of ``n_steps`` (tracing, compiling or loading it from the persistent
+    cache) in the MJX thread, and returns at once: the caller prepares its first batch
+    meanwhile, and that batch's rollout, queued behind, starts once the program is ready.
+    Returns the ``Future`` of the build (its errors also surface in the first rollout's
+    ``result``)."""
+    from foothold import devices
+
+    backend = resolve_backend(backend)
+    if backend == "c":
+        raise ValueError("prepare_mjx builds MJX programs; MuJoCo C needs none")
+    check_model_config(model, config)
+    marks = tuple(int(k) for k in marks)
+    mesh = devices.batch_mesh()
+    chunk = _mjx_chunk(n_world, config.mjx_collider, mesh)
+    impl = "jax" if backend == "mjx" else "warp"
+    return _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, impl, config.mjx_contacts,
+                                config.mjx_collider, mesh)
+
+
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
                   collider: str = "prisms") -> PendingRecording:
     """Dispatches the batch in chunks over the batch mesh of every local device
     (``foothold.devices``): a chunk is ``devices.device_batch`` worlds per device (on XLA:CPU at
     most ``MJX_CPU_CHUNK[collider]``), the last one padded with copies of the last world so
-    that one program (one compile) serves all."""
+    that one program (one compile) serves all. The inputs are put on the devices here; the
+    program runs in the MJX thread (:func:`_mjx_thread`), so this returns at once."""
     import jax
 
     from foothold import devices
 
     n_world, n_steps, _ = ctrl.shape
     mesh = devices.batch_mesh()
-    chunk = devices.device_batch(n_world, mesh.size, jax.default_backend(), MJX_CPU_CHUNK[collider]) * mesh.size
-    runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh)
+    chunk = _mjx_chunk(n_world, collider, mesh)
     sharding = devices.batch_sharding(mesh)
     inputs = (np.asarray(hfield, np.float32), np.asarray(qpos0, np.float32), np.asarray(qvel0, np.float32), ctrl)
-    parts = []
-    for start in _chunks(n_world, chunk, "MJX rollout"):
-        idx = devices.pad_index(start, chunk, n_world)
-        out = runner(*(jax.device_put(x[idx], sharding) for x in inputs))
-        parts.append((out, min(chunk, n_world - start)))
+    starts = list(range(0, n_world, chunk))
+    # copies to the devices are asynchronous: they overlap the program running before this one
+    placed = [[jax.device_put(x[devices.pad_index(start, chunk, n_world)], sharding) for x in inputs]
+              for start in starts]
 
-    def finish() -> Recording:
-        kept = [Recording(*(np.asarray(f)[:keep] for f in out)) for out, keep in parts]
-        return Recording(*(np.concatenate(f, axis=0) for f in zip(*kept)))
+    def run() -> Recording:
+        runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh)
+        parts = []
+        for i in _chunks(n_world, chunk, "MJX rollout"):
+            out = runner(*placed[i // chunk])
+            placed[i // chunk] = None  # the chunk's inputs are freed once it has run
+            keep = min(chunk, n_world - i)
+            parts.append(Recording(*(np.asarray(f)[:keep] for f in out)))
+        return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
 
-    return PendingRecording(finish)
+    return PendingRecording(_mjx_thread().submit(run).result)
 
 
 # XLA's working set of one MJX-JAX world inside the rollout, in units of that world's mjx.Data:
@@ -429,8 +480,10 @@ _RUNNERS: dict = {}
 
 def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
                 collider: str = "prisms", mesh=None):
-    """Jitted batched rollout for one (model, shape, collider, mesh) signature, compiled once
-    per process; its inputs and outputs are split over ``mesh`` along the batch axis."""
+    """Batched rollout for one (model, shape, collider, mesh) signature, traced and compiled
+    once per process ahead of its first call (``jit(...).lower(...).compile()``, so that
+    :func:`prepare_mjx` can build it before any input exists); its inputs and outputs are split
+    over ``mesh`` along the batch axis."""
     from foothold import devices
 
     mesh = devices.batch_mesh() if mesh is None else mesh
@@ -504,6 +557,10 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
             return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
     run = devices.batch_map(run, mesh)  # each device rolls out its slice of the batch
+    sharding = devices.batch_sharding(mesh)
+    shapes = ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))
+    run = run.lower(*(jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding)
+                      for shape in shapes)).compile()
 
     _RUNNERS[key] = (run, model)  # keep the model alive so its id stays unique
     return run

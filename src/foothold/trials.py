@@ -280,10 +280,7 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     """Commanded trunk and foot paths of every world -> IK -> rate-limited joint targets."""
     n = batch.heights.shape[0]
     steps = config.phase_steps()
-    names = list(steps)
-    bounds = np.cumsum([0] + [steps[k] for k in names])
-    start = dict(zip(names, bounds[:-1]))
-    n_steps = int(bounds[-1])
+    start, n_steps = _phase_starts(config)
     t = np.arange(n_steps)
 
     def ramp(phase):  # 0 before the phase, smooth 0 -> 1 during it, 1 after
@@ -310,11 +307,24 @@ def plan_trials(batch: TrialBatch, config: TrialConfig) -> TrialPlan:
     qpos0 = np.concatenate([trunk0, np.tile([1.0, 0, 0, 0], (n, 1)), np.asarray(q0)], axis=1)
     disp = np.concatenate([config.step_length * d, np.zeros((n, 1))], axis=1)  # B's trunk move
     f = np.where(in_a[None, :, None], disp[:, None, :], -disp[:, None, :])
+    return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=trial_marks(config), f=f,
+                     foot_z=foot_z)
+
+
+def _phase_starts(config: TrialConfig) -> tuple[dict[str, int], int]:
+    """First step of each phase, and the number of steps of a trial."""
+    steps = config.phase_steps()
+    bounds = np.cumsum([0] + list(steps.values()))
+    return {name: int(b) for name, b in zip(steps, bounds[:-1])}, int(bounds[-1])
+
+
+def trial_marks(config: TrialConfig) -> tuple[int, ...]:
+    """The steps a trial's recording keeps (``TrialPlan.marks``)."""
+    start, n_steps = _phase_starts(config)
     # loaded phase of B: from the end of its reload (after its own swing) to the end of hold B;
     # of A: from the end of its reload to the end. Not from the touchdown itself: the servos
     # still lag the swing there (3.9 mm median foot motion on flat ground after touchdown).
-    marks = (start["lift_a"] - 1, start["lower_a"] - 1, start["lift_b"] - 1, n_steps - 1)
-    return TrialPlan(ctrl=np.asarray(ctrl), qpos0=qpos0, reachable=np.asarray(ok), marks=marks, f=f, foot_z=foot_z)
+    return start["lift_a"] - 1, start["lower_a"] - 1, start["lift_b"] - 1, n_steps - 1
 
 
 _BLOCK = np.array([(0, 0)] + list(features.RING_OFFSETS), np.int32)  # a cell and its 8 neighbours
@@ -369,6 +379,17 @@ class PendingTrials(NamedTuple):
     config: TrialConfig
     plan: TrialPlan
     recording: sim.PendingRecording
+
+
+def prepare_trials(n_world: int, config: TrialConfig = TrialConfig()):
+    """Starts building the MJX program for batches of ``n_world`` trials in the background
+    (``sim.prepare_mjx``), so its tracing and compile overlap the caller's planning of the first
+    batch; returns its ``Future``, or None for MuJoCo C, which needs no program."""
+    if sim.resolve_backend(config.backend) == "c":
+        return None
+    _, n_steps = _phase_starts(config)
+    return sim.prepare_mjx(world_model(config), n_world, n_steps, trial_marks(config), config.sim,
+                           backend=config.backend)
 
 
 def run_trials(batch: TrialBatch, config: TrialConfig = TrialConfig(), *,
