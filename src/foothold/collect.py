@@ -229,20 +229,25 @@ def request_deterministic_xla() -> bool:
 
 
 # "auto" splits a sweep into at least this many shards where the shard size comes from device
-# memory, so that the host plans one shard while the devices run another
+# memory, so that the host plans one shard while the devices run another...
 PIPELINE_SHARDS = 2
+# ...but only where every device still gets at least this many trials per shard: a smaller batch
+# leaves a GPU under-filled, and one shard of the paper preset's 5,600 trials ran faster than two
+# of 2,800 on one H200 (docs/design/physics.md §6)
+PIPELINE_MIN_TRIALS = 8192
 
 
 def shard_trials_for_memory(n_trials: int, n_devices: int, worlds_per_device: int) -> int:
     """Trials per shard of an ``n_trials`` sweep on ``n_devices`` devices that hold at most
-    ``worlds_per_device`` worlds each: as few shards as memory allows but at least
-    :data:`PIPELINE_SHARDS` (fewer only for fewer trials), equal in size, a multiple of the
-    device count, never more than the devices hold."""
+    ``worlds_per_device`` worlds each: as few shards as memory allows, but at least
+    :data:`PIPELINE_SHARDS` where each device still gets :data:`PIPELINE_MIN_TRIALS` trials per
+    shard; equal in size, a multiple of the device count, never more than the devices hold."""
     n_trials = bounds.check_int(n_trials, "n_trials", error=SweepConfigError, low=1)
     n_devices = bounds.check_int(n_devices, "n_devices", error=SweepConfigError, low=1)
     worlds_per_device = bounds.check_int(worlds_per_device, "worlds_per_device", error=SweepConfigError, low=1)
     cap = worlds_per_device * n_devices
-    n_shards = max(min(PIPELINE_SHARDS, n_trials), -(-n_trials // cap))
+    pipeline = PIPELINE_SHARDS if n_trials >= PIPELINE_SHARDS * PIPELINE_MIN_TRIALS * n_devices else 1
+    n_shards = max(pipeline, -(-n_trials // cap))
     return min(devices.padded(-(-n_trials // n_shards), n_devices), cap)
 
 
