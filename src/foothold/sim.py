@@ -360,9 +360,9 @@ def _upright(quat):
 
 class PendingRecording:
     """A rollout under way: :meth:`result` waits for it and returns the :class:`Recording`
-    (once; later calls return the same one). MJX-JAX hands its batches to the devices and
-    returns at once (JAX dispatches asynchronously), so the host can plan the next batch
-    meanwhile; MuJoCo C runs in :meth:`result`."""
+    (once; later calls return the same one). MJX-JAX hands its batches to the MJX thread
+    (:func:`_mjx_thread`) and returns at once, so the host can plan the next batch meanwhile;
+    MuJoCo C runs in :meth:`result`."""
 
     def __init__(self, finish: Callable[[], Recording]):
         self._finish, self._result = finish, None
@@ -378,9 +378,8 @@ _MJX_THREAD: list = []  # the one thread that hands MJX-JAX programs to the devi
 
 def _mjx_thread():
     """The process's MJX thread. A GPU rollout keeps the thread that launched it until the
-    devices are done (the solver's while loop is steered from the host), so programs are
-    launched from this thread, in order, and the caller's thread stays free to prepare the next
-    batch meanwhile (docs/design/physics.md §6)."""
+    devices are done (measured: docs/design/physics.md §6), so programs are launched from this
+    thread, in order, and the caller's thread stays free to prepare the next batch meanwhile."""
     from concurrent.futures import ThreadPoolExecutor
 
     if not _MJX_THREAD:

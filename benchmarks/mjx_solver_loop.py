@@ -1,0 +1,67 @@
+"""MJX physics of the stance trials with MJX's Newton solver loop or a fixed-count one, with or
+without XLA's deterministic GPU ops: times and a hash of the recording (physics.md §6, "Tried and
+not adopted").
+
+    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,while_nodet,fixed_nodet} N
+
+``fixed`` runs ``mujoco.mjx._src.solver.solve`` with its ``while_loop`` replaced by a
+``fori_loop`` of ``opt.iterations`` steps in which worlds that are done keep their state (what
+a vmapped while loop does to them), so the bits are MJX's, and XLA sees a loop of known trip
+count, whose condition need not be read back to the host every iteration. ``*_nodet`` leaves out
+``--xla_gpu_deterministic_ops`` (which the sweeps set, ``collect.request_deterministic_xla``).
+Prints one JSON line and appends it to ``$OUT/solver.jsonl``.
+"""
+import sys, time, os, hashlib, json  # noqa: E401
+variant, n = sys.argv[1], int(sys.argv[2])
+import jax, jax.numpy as jnp
+from mujoco.mjx._src import solver as S
+
+def solve_fixed(m, d):
+    """MJX's solve with its while loop run as a fixed count of m.opt.iterations, lanes that are done masked"""
+    from mujoco.mjx._src import math
+    def cond(ctx):
+        improvement = S._rescale(m, d, ctx.prev_cost - ctx.cost)
+        gradient = S._rescale(m, d, math.norm(ctx.grad))
+        done = ctx.solver_niter >= m.opt.iterations
+        done |= improvement < m.opt.tolerance
+        done |= gradient < m.opt.tolerance
+        return ~done
+    def body(ctx):
+        ctx = S._linesearch(m, d, ctx)
+        ctx = S._update_constraint(m, d, ctx)
+        ctx = S._update_gradient(m, d, ctx)
+        assert m.opt.solver == S.SolverType.NEWTON
+        return ctx.replace(search=-ctx.Mgrad, solver_niter=ctx.solver_niter + 1)
+    qacc = d.qacc_smooth
+    if not m.opt.disableflags & S.DisableBit.WARMSTART:
+        warm = S.Context.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
+        smth = S.Context.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
+        qacc = jnp.where(warm.cost < smth.cost, d.qacc_warmstart, d.qacc_smooth)
+    d = d.replace(qacc=qacc)
+    ctx = S.Context.create(m, d)
+    def step(_, ctx):
+        go = cond(ctx)
+        new = body(ctx)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(go, a, b), new, ctx)
+    ctx = jax.lax.fori_loop(0, m.opt.iterations, step, ctx)
+    return d.tree_replace({'qfrc_constraint': ctx.qfrc_constraint, 'qacc': ctx.qacc, '_impl.efc_force': ctx.efc_force})
+
+if variant.startswith("fixed"):
+    S.solve = solve_fixed
+if not variant.endswith("nodet"):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_deterministic_ops=true").strip()
+import numpy as np
+from foothold import trials, sim, bench_stages
+config = trials.TrialConfig(backend="mjx")
+batch = trials.validate_batch(bench_stages.trial_batch(n))
+model = trials.world_model(config)
+plan = trials.plan_trials(batch, config)
+hfield, qvel0 = sim.hfield_batch(batch.heights), np.zeros((n, model.nv))
+t = time.perf_counter(); rec = trials.rollout(model, hfield, plan, config, qvel0); first = time.perf_counter() - t
+t = time.perf_counter(); rec = trials.rollout(model, hfield, plan, config, qvel0); run = time.perf_counter() - t
+h = hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in rec)).hexdigest()[:16]
+out = dict(variant=variant, n=n, first_s=round(first, 2), run_s=round(run, 3), env_steps_per_s=round(n * 950 / run),
+           hash=h, finite=int(np.sum(rec.finite)), device=str(jax.devices()[0].device_kind))
+print(json.dumps(out))
+with open(os.path.join(os.environ.get("OUT", "/tmp"), "solver.jsonl"), "a") as f:
+    f.write(json.dumps(out) + "\n")
