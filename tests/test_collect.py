@@ -260,6 +260,51 @@ def test_mjx_sweep_is_deterministic_and_close_to_c(clean_tiny, tmp_path):
     assert spearmanr(mjx["slippage"][both], c["slippage"][both]).statistic >= 0.7
 
 
+def test_mjx_sweep_builds_its_program_ahead_and_plans_while_the_devices_run(tmp_path, monkeypatch):
+    """MJX-JAX sweep: the program is built (once) in the MJX thread, asked for before the first
+    shard is planned; each rollout runs in that thread, and the host plans shard k + 1 before
+    shard k is done, not after it. The shards have the bytes of a sweep whose program is built on the first
+    rollout."""
+    import threading
+    import time
+
+    config = dataclasses.replace(TINY, trial=dataclasses.replace(TINY.trial, backend="mjx"))
+    events = []
+    note = lambda *e: events.append((time.perf_counter(), threading.current_thread().name, *e))  # noqa: E731
+    build, plan, prepare = sim._mjx_runner, trials.plan_trials, trials.prepare_trials
+
+    def traced_build(*args, **kwargs):
+        note("build")
+        runner = build(*args, **kwargs)
+
+        def run(*inputs):
+            note("run start")
+            time.sleep(2.0)  # physics slower than the host's work on a shard, as on a GPU
+            out = runner(*inputs)
+            out = [np.asarray(x) for x in out]  # done on the devices
+            note("run end")
+            return out
+        return run
+
+    monkeypatch.setattr(sim, "_mjx_runner", traced_build)
+    monkeypatch.setattr(trials, "plan_trials", lambda *a, **k: (note("plan"), plan(*a, **k))[1])
+    monkeypatch.setattr(trials, "prepare_trials", lambda *a, **k: (note("prepare"), prepare(*a, **k))[1])
+    monkeypatch.setattr(sim, "_RUNNERS", {})
+    ahead = collect.collect_primitives(config, tmp_path / "ahead", progress=False, figures=False)
+    kinds = [e[2] for e in events]
+    assert kinds.index("prepare") < kinds.index("plan")
+    assert {name for _, name, kind in events if kind in ("build", "run start")} == {"foothold-mjx_0"}
+    assert kinds.count("run start") == config.n_shards
+    runs_at = [t for t, _, kind in events if kind in ("run start", "run end")]
+    plans_at = [t for t, _, kind in events if kind == "plan"]
+    assert plans_at[1] < runs_at[1] and plans_at[2] < runs_at[3]  # shard k + 1 planned before shard k is done
+
+    monkeypatch.setattr(trials, "prepare_trials", lambda *a, **k: None)
+    monkeypatch.setattr(sim, "_RUNNERS", {})
+    on_demand = collect.collect_primitives(config, tmp_path / "on_demand", progress=False, figures=False)
+    assert shard_bytes(ahead) == shard_bytes(on_demand)
+
+
 def test_deterministic_xla_request(monkeypatch):
     import os
 

@@ -253,3 +253,10 @@ def test_off_cell_marks_the_feet_resting_above_their_target():
     above = r.p_start[..., 2] - r.target[..., 2]
     np.testing.assert_array_equal(r.status == trials.STATUS["off_cell"], above > 1e-5)
     assert np.all(r.status[0] == trials.STATUS["ok"])
+
+
+def test_prepare_trials_builds_nothing_for_mujoco_c():
+    config = trials.TrialConfig(backend="c")
+    assert trials.prepare_trials(4, config) is None
+    with pytest.raises(ValueError, match="MuJoCo C needs none"):
+        sim.prepare_mjx(trials.world_model(config), 4, 950, trials.trial_marks(config), config.sim, backend="c")
