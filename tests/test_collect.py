@@ -305,6 +305,27 @@ def test_mjx_sweep_builds_its_program_ahead_and_plans_while_the_devices_run(tmp_
     assert shard_bytes(ahead) == shard_bytes(on_demand)
 
 
+def test_a_repeated_mjx_sweep_loads_its_traced_program_and_gives_the_same_bytes(tmp_path, monkeypatch):
+    """With the persistent compilation cache on, the second process-like run (no program in
+    memory) loads the rollout kept by the first (sim._kept_program) instead of tracing it, and
+    writes the same shards."""
+    from foothold import devices
+
+    config = dataclasses.replace(TINY, trial=dataclasses.replace(TINY.trial, backend="mjx"))
+    monkeypatch.setattr(devices, "compilation_cache_in_use", lambda: str(tmp_path / "cache"))
+    monkeypatch.setattr(sim, "_RUNNERS", {})
+    traced = collect.collect_primitives(config, tmp_path / "traced", progress=False, figures=False)
+    assert list((tmp_path / "cache" / sim.PROGRAMS_FOLDER).glob("rollout-*.jaxexport"))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the rollout was traced again")
+
+    monkeypatch.setattr(sim, "_rollout_program", refuse)
+    monkeypatch.setattr(sim, "_RUNNERS", {})
+    loaded = collect.collect_primitives(config, tmp_path / "loaded", progress=False, figures=False)
+    assert shard_bytes(traced) == shard_bytes(loaded)
+
+
 def test_deterministic_xla_request(monkeypatch):
     import os
 

@@ -153,3 +153,50 @@ def test_cli_backends_are_sims():
     from foothold import cli
 
     assert cli.BACKENDS == sim.BACKENDS
+
+
+def test_a_traced_program_is_kept_beside_the_compilation_cache(tmp_path, monkeypatch, model):
+    """sim._kept_program: with a cache folder the traced program is written there (jax.export)
+    and the next build loads it instead of tracing; another signature traces again, a damaged
+    file is traced again and replaced, and without a cache nothing is kept."""
+    import jax
+    import jax.numpy as jnp
+
+    from foothold import devices
+
+    mesh = devices.batch_mesh()
+    sharding = devices.batch_sharding(mesh)
+    specs = [jax.ShapeDtypeStruct((4, 3), jnp.float32, sharding=sharding)]
+    traced = []
+
+    def trace(scale=2.0):
+        traced.append(scale)
+        return devices.batch_map(lambda x: (jnp.sin(x) * scale, x.sum(axis=1)), mesh)
+
+    def build(signature, trace_fn=trace):
+        program = sim._kept_program(trace_fn, specs, signature, model, mesh)
+        return [np.asarray(y) for y in program.lower(*specs).compile()(x)]
+
+    x = jax.device_put(np.arange(12, dtype=np.float32).reshape(4, 3), sharding)
+    want = [np.sin(np.asarray(x)) * 2.0, np.asarray(x).sum(axis=1)]
+    monkeypatch.setattr(devices, "compilation_cache_in_use", lambda: str(tmp_path))
+    first = build(("t", 1))
+    kept = list((tmp_path / sim.PROGRAMS_FOLDER).glob("t-*.jaxexport"))
+    assert len(kept) == 1 and traced == [2.0]
+
+    def refuse():
+        raise AssertionError("traced although a kept program exists")
+    second = build(("t", 1), refuse)
+    for a, b, w in zip(first, second, want):
+        np.testing.assert_allclose(a, w, rtol=1e-6)
+        assert a.tobytes() == b.tobytes()
+
+    build(("t", 2), lambda: trace(3.0))  # another signature: its own file
+    assert traced == [2.0, 3.0] and len(list((tmp_path / sim.PROGRAMS_FOLDER).glob("t-*"))) == 2
+    kept[0].write_bytes(b"not a program")
+    again = build(("t", 1))
+    assert traced == [2.0, 3.0, 2.0] and again[0].tobytes() == first[0].tobytes()
+    assert kept[0].read_bytes() != b"not a program"
+    monkeypatch.setattr(devices, "compilation_cache_in_use", lambda: None)
+    build(("u", 1))
+    assert traced[-1] == 2.0 and not list((tmp_path / sim.PROGRAMS_FOLDER).glob("u-*"))

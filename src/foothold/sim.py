@@ -482,7 +482,8 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     """Batched rollout for one (model, shape, collider, mesh) signature, traced and compiled
     once per process ahead of its first call (``jit(...).lower(...).compile()``, so that
     :func:`prepare_mjx` can build it before any input exists); its inputs and outputs are split
-    over ``mesh`` along the batch axis."""
+    over ``mesh`` along the batch axis. With the persistent compilation cache on, the traced
+    program is kept beside it (:func:`_kept_program`), so a later process skips the tracing."""
     from foothold import devices
 
     mesh = devices.batch_mesh() if mesh is None else mesh
@@ -491,12 +492,35 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
         return _RUNNERS[key][0]
     import jax
     import jax.numpy as jnp
-    from mujoco import mjx
 
     from foothold import mjx_collision
 
     if impl == "jax":
         mjx_collision.check_mjx()  # before any tracing: refuses an MJX whose private functions changed
+    sharding = devices.batch_sharding(mesh)
+    shapes = ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))
+    specs = [jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding) for shape in shapes]
+    program = _kept_program(
+        lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh), specs,
+        ("rollout", n_steps, marks, batch, impl, contacts, collider), model, mesh)
+    compiled = program.lower(*specs).compile()
+
+    def run(*inputs) -> Recording:
+        return Recording(*compiled(*inputs))
+
+    _RUNNERS[key] = (run, model)  # keep the model alive so its id stays unique
+    return run
+
+
+def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, contacts: int, collider: str, mesh):
+    """The jitted batched rollout of :func:`_mjx_runner` (a tuple of :class:`Recording`'s
+    fields out), split over ``mesh``."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from foothold import devices, mjx_collision
+
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
     mx = mjx.put_model(hot, impl=impl)
@@ -542,10 +566,10 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
         (d, _, (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite), _ = jax.lax.scan(
             step, carry0, (jnp.arange(n_steps), ctrl))
         nan = jnp.float32(jnp.nan)
-        return Recording(feet=feet_rec, slide=slide_rec, slide_path=path_rec,
-                         trunk_pos=pose_rec[:, :3], trunk_quat=pose_rec[:, 3:7],
-                         min_trunk_z=jnp.where(finite, min_z, nan),
-                         min_upright=jnp.where(finite, min_up, nan), finite=finite)
+        return tuple(Recording(feet=feet_rec, slide=slide_rec, slide_path=path_rec,
+                               trunk_pos=pose_rec[:, :3], trunk_quat=pose_rec[:, 3:7],
+                               min_trunk_z=jnp.where(finite, min_z, nan),
+                               min_upright=jnp.where(finite, min_up, nan), finite=finite))
 
     batched = jax.vmap(one_world, in_axes=(in_axes, 0, 0, 0))
 
@@ -555,11 +579,58 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
         with scope:  # one Model whose hfield_data carries the batch axis; every other leaf is shared
             return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
-    run = devices.batch_map(run, mesh)  # each device rolls out its slice of the batch
-    sharding = devices.batch_sharding(mesh)
-    shapes = ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))
-    run = run.lower(*(jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding)
-                      for shape in shapes)).compile()
+    return devices.batch_map(run, mesh)  # each device rolls out its slice of the batch
 
-    _RUNNERS[key] = (run, model)  # keep the model alive so its id stays unique
-    return run
+
+PROGRAMS_FOLDER = "foothold-programs"  # inside the persistent compilation cache's folder
+
+
+def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjModel, mesh):
+    """A jitted program equal to ``trace()``'s, from the traced program kept in the persistent
+    compilation cache's folder when there is one for this exact signature, else traced now
+    (and kept there, as ``jax.export`` bytes, for the next process).
+
+    The file is named by a digest of everything the trace depends on: ``signature``, the
+    model's bytes, the mesh's devices, the jax, jaxlib, mujoco and mujoco-mjx releases, JAX's
+    x64 and matmul-precision settings and the source of every foothold module, so any change
+    to them traces again. Compiling the kept program from its StableHLO gives the program a
+    trace gives (the cold process compiles the same module), so the persistent cache serves
+    it and its bits are the same. Without the cache (``FOOTHOLD_JAX_CACHE=off``) nothing is
+    kept; a file that cannot be read or written is traced again."""
+    import hashlib
+
+    import jax
+    import jaxlib
+    from jax import export
+    from mujoco import mjx
+
+    from foothold import devices
+
+    cache = devices.compilation_cache_in_use()
+    if cache is None:
+        return trace()
+    digest = hashlib.sha256()
+    for part in (signature, jax.__version__, jaxlib.__version__, mujoco.__version__,
+                 getattr(mjx, "__version__", None), jax.config.jax_enable_x64,
+                 jax.config.jax_default_matmul_precision, devices.mesh_record(mesh)):
+        digest.update(repr(part).encode())
+    buffer = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    digest.update(buffer.tobytes())
+    for source in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(source.name.encode() + source.read_bytes())
+    path = Path(cache) / PROGRAMS_FOLDER / f"{signature[0]}-{digest.hexdigest()[:32]}.jaxexport"
+    sharding = specs[0].sharding
+    try:
+        exported = export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # noqa: BLE001 - absent, partial or from another jax: trace again
+        exported = export.export(trace())(*specs)
+        try:
+            data = exported.serialize()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        except (OSError, ImportError):  # a read-only cache, or no flatbuffers: the next process traces too
+            pass
+    return jax.jit(exported.call, in_shardings=sharding, out_shardings=sharding)
