@@ -158,7 +158,8 @@ def test_cli_backends_are_sims():
 def test_a_traced_program_is_kept_beside_the_compilation_cache(tmp_path, monkeypatch, model):
     """sim._kept_program: with a cache folder the traced program is written there (jax.export)
     and the next build loads it instead of tracing; another signature traces again, a damaged
-    file is traced again and replaced, and without a cache nothing is kept."""
+    file is traced again and replaced, and without a cache, or for a program jax.export
+    refuses, nothing is kept."""
     import jax
     import jax.numpy as jnp
 
@@ -200,3 +201,10 @@ def test_a_traced_program_is_kept_beside_the_compilation_cache(tmp_path, monkeyp
     monkeypatch.setattr(devices, "compilation_cache_in_use", lambda: None)
     build(("u", 1))
     assert traced[-1] == 2.0 and not list((tmp_path / sim.PROGRAMS_FOLDER).glob("u-*"))
+
+    def refused(fn, **kwargs):
+        raise ValueError("a custom call jax.export does not take")
+    monkeypatch.setattr(devices, "compilation_cache_in_use", lambda: str(tmp_path))
+    monkeypatch.setattr(jax.export, "export", refused)
+    used = build(("v", 1))  # refused by jax.export: used as traced, nothing kept
+    assert used[0].tobytes() == first[0].tobytes() and not list((tmp_path / sim.PROGRAMS_FOLDER).glob("v-*"))

@@ -596,7 +596,8 @@ def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjMode
     to them traces again. Compiling the kept program from its StableHLO gives the program a
     trace gives (the cold process compiles the same module), so the persistent cache serves
     it and its bits are the same. Without the cache (``FOOTHOLD_JAX_CACHE=off``) nothing is
-    kept; a file that cannot be read or written is traced again."""
+    kept; a file that cannot be read or written is traced again, and a program that
+    ``jax.export`` refuses is used as traced."""
     import hashlib
 
     import jax
@@ -624,7 +625,11 @@ def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjMode
     try:
         exported = export.deserialize(bytearray(path.read_bytes()))
     except Exception:  # noqa: BLE001 - absent, partial or from another jax: trace again
-        exported = export.export(trace())(*specs)
+        program = trace()
+        try:
+            exported = export.export(program)(*specs)
+        except Exception:  # noqa: BLE001 - a program jax.export refuses (a custom call...): not kept
+            return program
         try:
             data = exported.serialize()
             path.parent.mkdir(parents=True, exist_ok=True)
