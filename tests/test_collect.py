@@ -599,8 +599,8 @@ def test_cli_names_a_bad_process_flag(tmp_path, capsys):
 
 def test_shard_size_from_device_memory():
     """As few equal shards as the devices hold, at least two (the host plans one while the
-    devices run the other) where each device keeps PIPELINE_MIN_TRIALS per shard, a multiple
-    of the device count, never more than memory allows."""
+    devices run the other) where each device keeps PIPELINE_MIN_TRIALS per shard, one for each
+    process at least, a multiple of the device count, never more than memory allows."""
     size = collect.shard_trials_for_memory
     assert size(35_840, 1, 130_000) == 17_920  # memory is no limit: two shards
     assert size(35_840, 1, 10_000) == 8_960  # four shards of what memory holds
@@ -609,6 +609,9 @@ def test_shard_size_from_device_memory():
     assert size(5_600, 1, 100_000) == 5_600  # too few trials to keep a GPU filled in two shards
     assert size(35_840, 4, 100_000) == 35_840  # the same over four devices
     assert size(32, 2, 100) == 32
+    assert size(5_600, 1, 100_000, 2) == 2_800  # a shard for each of two processes
+    assert size(35_840, 1, 130_000, 2) == 8_960  # and two each where the shards stay large
+    assert size(1, 1, 5, 2) == 1
     assert size(1, 1, 5) == 1
     assert size(10, 1, 3) == 3  # 4 shards of at most 3
     for n_trials, n_devices, per_device in ((35_840, 2, 4321), (5_600, 3, 700), (33, 4, 5)):
@@ -616,7 +619,7 @@ def test_shard_size_from_device_memory():
         assert got % n_devices == 0 and got <= n_devices * per_device
         if n_trials >= collect.PIPELINE_SHARDS * collect.PIPELINE_MIN_TRIALS * n_devices:
             assert -(-n_trials // got) >= collect.PIPELINE_SHARDS
-    for bad in (dict(n_trials=0), dict(n_devices=0), dict(worlds_per_device=0)):
+    for bad in (dict(n_trials=0), dict(n_devices=0), dict(worlds_per_device=0), dict(n_processes=0)):
         args = dict(n_trials=10, n_devices=1, worlds_per_device=5) | bad
         with pytest.raises(collect.SweepConfigError, match=next(iter(bad))):
             size(**args)

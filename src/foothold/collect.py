@@ -237,23 +237,28 @@ PIPELINE_SHARDS = 2
 PIPELINE_MIN_TRIALS = 8192
 
 
-def shard_trials_for_memory(n_trials: int, n_devices: int, worlds_per_device: int) -> int:
-    """Trials per shard of an ``n_trials`` sweep on ``n_devices`` devices that hold at most
-    ``worlds_per_device`` worlds each: as few shards as memory allows, but at least
-    :data:`PIPELINE_SHARDS` where each device still gets :data:`PIPELINE_MIN_TRIALS` trials per
-    shard; equal in size, a multiple of the device count, never more than the devices hold."""
+def shard_trials_for_memory(n_trials: int, n_devices: int, worlds_per_device: int, n_processes: int = 1) -> int:
+    """Trials per shard of an ``n_trials`` sweep run by ``n_processes`` processes on
+    ``n_devices`` devices each that hold at most ``worlds_per_device`` worlds each: as few shards
+    as memory allows, but a shard for every process, and :data:`PIPELINE_SHARDS` for every
+    process where each device still gets :data:`PIPELINE_MIN_TRIALS` trials per shard; equal in
+    size, a multiple of the device count, never more than the devices hold."""
     n_trials = bounds.check_int(n_trials, "n_trials", error=SweepConfigError, low=1)
     n_devices = bounds.check_int(n_devices, "n_devices", error=SweepConfigError, low=1)
     worlds_per_device = bounds.check_int(worlds_per_device, "worlds_per_device", error=SweepConfigError, low=1)
+    n_processes = bounds.check_int(n_processes, "n_processes", error=SweepConfigError, low=1)
     cap = worlds_per_device * n_devices
-    pipeline = PIPELINE_SHARDS if n_trials >= PIPELINE_SHARDS * PIPELINE_MIN_TRIALS * n_devices else 1
-    n_shards = max(pipeline, -(-n_trials // cap))
+    per_process = -(-n_trials // n_processes)
+    pipeline = PIPELINE_SHARDS if per_process >= PIPELINE_SHARDS * PIPELINE_MIN_TRIALS * n_devices else 1
+    n_shards = min(n_trials, max(pipeline * n_processes, -(-n_trials // cap)))
     return min(devices.padded(-(-n_trials // n_shards), n_devices), cap)
 
 
-def resolve_shard_trials(config: SweepConfig, out: Path | None = None, *, resume: bool = False) -> SweepConfig:
+def resolve_shard_trials(config: SweepConfig, out: Path | None = None, *, resume: bool = False,
+                         processes: int = 1) -> SweepConfig:
     """``config`` with the shard size of this machine: on devices that report their free
-    memory (GPUs), :func:`shard_trials_for_memory` with ``sim.mjx_world_bytes`` per world;
+    memory (GPUs), :func:`shard_trials_for_memory` with ``sim.mjx_world_bytes`` per world
+    (``processes``: how many processes share the sweep);
     elsewhere (XLA:CPU, MuJoCo C) the config's own ``shard_trials``. A resumed folder keeps the
     shard size it was started with (its config.json), wherever it resumes."""
     if resume and out is not None and (out / "config.json").is_file():
@@ -272,7 +277,8 @@ def resolve_shard_trials(config: SweepConfig, out: Path | None = None, *, resume
     model = trials.world_model(config.trial)
     n_steps = sum(config.trial.phase_steps().values())
     per_device = devices.batch_for_memory(min(free), sim.mjx_world_bytes(model, n_steps))
-    return dataclasses.replace(config, shard_trials=shard_trials_for_memory(config.n_trials, mesh.size, per_device))
+    return dataclasses.replace(config, shard_trials=shard_trials_for_memory(config.n_trials, mesh.size, per_device,
+                                                                            processes))
 
 
 class _Shard(NamedTuple):
@@ -367,7 +373,8 @@ def collect_primitives(
 
         render.check_gl()
     if shard_trials == "auto":
-        config = resolve_shard_trials(config, runs.check_out_folder(out), resume=resume)
+        config = resolve_shard_trials(config, runs.check_out_folder(out), resume=resume,
+                                      processes=group.num_processes)
     plan = plan_sweep(config)  # host-side, before any compilation
 
     # From here on the folder's lock is held (runs.locked_stage), shared with the group if any
