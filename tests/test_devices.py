@@ -163,7 +163,7 @@ sim.MJX_CPU_CHUNK["surface"] = 2
 TINY = collect.SweepConfig(n_variants=3, directions_deg=(30.0,), repeats=3, shard_trials=4,
                            trial=dataclasses.replace(trials.TrialConfig(), backend="mjx"))
 out = collect.collect_primitives(TINY, sys.argv[1], progress=False, figures=False)
-compiles = {"rollout": [run._cache_size() for run, _ in sim._RUNNERS.values()],
+compiles = {"rollout": len(sim._RUNNERS),  # each built (traced and compiled) once, ahead of its first call
             "plan": trials._joint_targets._cache_size()}
 print(json.dumps({"devices": len(jax.local_devices()), "compiles": compiles,
                   "mesh": json.load(open(out / "manifest.json"))["mesh"],
@@ -185,7 +185,7 @@ def test_mjx_sweep_on_two_host_devices_gives_the_shards_of_one_and_compiles_once
     assert runs[2]["mesh"]["n_devices"] == 2 and runs[2]["mesh"]["device_kinds"] == [devices.device_kind(None)] * 2
     assert len(runs[1]["shards"]) == 3 and runs[1]["shards"] == runs[2]["shards"]
     for n in (1, 2):  # one compile per shape: the rollout once for all three shards, the plan once
-        assert runs[n]["compiles"] == {"rollout": [1], "plan": 1}, runs[n]
+        assert runs[n]["compiles"] == {"rollout": 1, "plan": 1}, runs[n]
 
 
 _WALK = """
