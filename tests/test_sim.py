@@ -208,3 +208,19 @@ def test_a_traced_program_is_kept_beside_the_compilation_cache(tmp_path, monkeyp
     monkeypatch.setattr(jax.export, "export", refused)
     used = build(("v", 1))  # refused by jax.export: used as traced, nothing kept
     assert used[0].tobytes() == first[0].tobytes() and not list((tmp_path / sim.PROGRAMS_FOLDER).glob("v-*"))
+
+
+def test_programs_queued_in_the_mjx_thread_can_be_dropped():
+    """sim.cancel_pending_mjx (an interrupted sweep): what is queued and not started is
+    cancelled, the running one finishes, and the next program gets a fresh thread."""
+    import threading
+
+    started, gate = threading.Event(), threading.Event()
+    worker = sim._mjx_thread()
+    running = worker.submit(lambda: (started.set(), gate.wait(30))[1])
+    queued = worker.submit(lambda: "ran")
+    assert started.wait(30)
+    sim.cancel_pending_mjx()
+    gate.set()
+    assert running.result(timeout=30) is True and queued.cancelled()
+    assert sim._mjx_thread() is not worker and sim._mjx_thread().submit(lambda: 1).result(timeout=30) == 1

@@ -394,14 +394,18 @@ def collect_primitives(
     with tqdm(total=config.n_trials, initial=manifest["counts"]["trials"], unit="trial", desc="primitive sweep",
               disable=not progress, dynamic_ncols=True) as bar:
         running = None
-        for index in [*todo, None]:  # start shard k + 1, then finish shard k
-            started = None if index is None else _start_shard(index, plan, config, start)
-            if running is not None:
-                record, manifest = _finish_shard(out, running, plan, config, group)
-                bar.update(record.n_valid)
-                bar.set_postfix(shard=f"{len(manifest['shards'])}/{config.n_shards}",
-                                nonfinite=manifest["counts"]["status"].get(nonfinite_code, 0))
-            running = started
+        try:
+            for index in [*todo, None]:  # start shard k + 1, then finish shard k
+                started = None if index is None else _start_shard(index, plan, config, start)
+                if running is not None:
+                    record, manifest = _finish_shard(out, running, plan, config, group)
+                    bar.update(record.n_valid)
+                    bar.set_postfix(shard=f"{len(manifest['shards'])}/{config.n_shards}",
+                                    nonfinite=manifest["counts"]["status"].get(nonfinite_code, 0))
+                running = started
+        except BaseException:  # an error or Ctrl-C: the shards queued for the devices are not run
+            sim.cancel_pending_mjx()
+            raise
 
     group.barrier("foothold-sweep-done")
     if group.process_id != 0:

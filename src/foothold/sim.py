@@ -387,6 +387,13 @@ def _mjx_thread():
     return _MJX_THREAD[0]
 
 
+def cancel_pending_mjx() -> None:
+    """Drops the MJX programs queued in the MJX thread and not started (a sweep interrupted by
+    an error or Ctrl-C); the one running finishes, since the process waits for it at exit."""
+    if _MJX_THREAD:
+        _MJX_THREAD.pop().shutdown(wait=False, cancel_futures=True)
+
+
 def _mjx_chunk(n_world: int, collider: str, mesh) -> int:
     """Worlds per program call of an ``n_world`` batch over ``mesh`` (see :func:`_simulate_mjx`)."""
     import jax
