@@ -441,19 +441,16 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
     chunk = _mjx_chunk(n_world, collider, mesh)
     sharding = devices.batch_sharding(mesh)
     inputs = (np.asarray(hfield, np.float32), np.asarray(qpos0, np.float32), np.asarray(qvel0, np.float32), ctrl)
-    starts = list(range(0, n_world, chunk))
     # copies to the devices are asynchronous: they overlap the program running before this one
-    placed = [[jax.device_put(x[devices.pad_index(start, chunk, n_world)], sharding) for x in inputs]
-              for start in starts]
+    placed = {start: [jax.device_put(x[devices.pad_index(start, chunk, n_world)], sharding) for x in inputs]
+              for start in range(0, n_world, chunk)}
 
     def run() -> Recording:
         runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh)
         parts = []
-        for i in _chunks(n_world, chunk, "MJX rollout"):
-            out = runner(*placed[i // chunk])
-            placed[i // chunk] = None  # the chunk's inputs are freed once it has run
-            keep = min(chunk, n_world - i)
-            parts.append(Recording(*(np.asarray(f)[:keep] for f in out)))
+        for start in _chunks(n_world, chunk, "MJX rollout"):
+            out = runner(*placed.pop(start))  # the chunk's inputs are freed once it has run
+            parts.append(Recording(*(np.asarray(f)[:min(chunk, n_world - start)] for f in out)))
         return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
 
     return PendingRecording(_mjx_thread().submit(run).result)
@@ -612,7 +609,7 @@ def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjMode
     from jax import export
     from mujoco import mjx
 
-    from foothold import devices
+    from foothold import devices, runs
 
     cache = devices.compilation_cache_in_use()
     if cache is None:
@@ -638,11 +635,7 @@ def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjMode
         except Exception:  # noqa: BLE001 - a program jax.export refuses (a custom call...): not kept
             return program
         try:
-            data = exported.serialize()
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(data)
-            os.replace(tmp, path)
+            runs.atomic_write_bytes(path, exported.serialize())
         except (OSError, ImportError):  # a read-only cache, or no flatbuffers: the next process traces too
             pass
     return jax.jit(exported.call, in_shardings=sharding, out_shardings=sharding)
