@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -192,6 +194,29 @@ def test_bad_input(z, cell, f, error):
         feature_maps(z, cell, f)
     with pytest.raises(error):
         feature_maps_numpy(z, cell, f)
+
+
+@pytest.mark.parametrize("f, accepted", [
+    ((10.0, 0.0, 0.0), True),
+    ((6.0, 8.0, 0.0), True),
+    ((1e-6, 0.0, 0.0), True),
+    ((10.0, 1e-7, 1e-7), False),  # |f| = 10 + 1e-15: one ulp past the bound, which a scaled norm rounds to 10
+    ((np.nextafter(10.0, 11.0), 0.0, 0.0), False),
+    ((np.nextafter(1e-6, 0.0), 0.0, 0.0), False),
+    ((1e200, 1e200, 0.0), False),
+])
+def test_movement_length_bounds_are_exact(f, accepted):
+    """check_f accepts f exactly when its correctly rounded length lies in F_NORM_RANGE, so the
+    CLI's --f and the configs' f agree with the documented bounds to the last bit."""
+    from foothold import features
+
+    assert (math.hypot(*f) <= 10.0 and math.hypot(*f) >= 1e-6) == accepted
+    if accepted:
+        features.check_f(f)
+    else:
+        with pytest.raises(FeatureError, match="a foot movement must be") as info:
+            features.check_f(f)
+        assert "length 10 m" not in str(info.value)  # a length past 10 is not printed as 10
 
 
 def test_cell_features_bad_cells(rough):

@@ -34,6 +34,7 @@ over f) and ``cell_features`` over gathered cells with one f per cell (what the 
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -188,6 +189,21 @@ def _is_traced(*xs) -> bool:
 F_NORM_RANGE = (1e-6, 10.0)  # m: a foot movement K3 can take a direction from, in float32
 
 
+def _lengths(arr: np.ndarray) -> np.ndarray:
+    """|v| of each 3-vector of ``arr`` (float64), without overflow or underflow, and correctly
+    rounded where it lies within a few ulps of a bound of :data:`F_NORM_RANGE`: there the scaled
+    norm's last bit decides acceptance, so those few lengths are taken again with ``math.hypot``."""
+    scale = np.abs(arr).max(axis=-1)  # |f| = scale * |f / scale|: no overflow, no underflow
+    norm = scale * np.linalg.norm(arr / np.where(scale > 0, scale, 1.0)[..., None], axis=-1)
+    flat, vectors = np.array(norm, np.float64).reshape(-1), arr.reshape(-1, 3)
+    near = np.zeros(flat.shape, bool)
+    for bound in F_NORM_RANGE:
+        near |= np.abs(flat - bound) <= 8 * np.spacing(bound)
+    for i in np.flatnonzero(near):
+        flat[i] = math.hypot(*vectors[i].tolist())
+    return flat.reshape(norm.shape)
+
+
 def check_f(f, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
     """Checks movement vectors ``f`` (batch_shape + (3,)): finite numbers whose length lies in
     :data:`F_NORM_RANGE` (m), so that their float32 direction is defined; float32 copy. Errors
@@ -202,13 +218,13 @@ def check_f(f, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise field_error(FeatureError, "f", "holds NaN/Inf")
     low, high = F_NORM_RANGE
-    scale = np.abs(arr).max(axis=-1)  # |f| = scale * |f / scale|: no overflow, no underflow
-    norm = scale * np.linalg.norm(arr / np.where(scale > 0, scale, 1.0)[..., None], axis=-1)
+    norm = _lengths(arr)
     if np.any(norm == 0):
         raise field_error(FeatureError, "f", "= 0 has no direction: K3 is undefined")
     if np.any((norm < low) | (norm > high)):
         bad = float(norm[(norm < low) | (norm > high)].flat[0])
-        raise field_error(FeatureError, "f", f"has length {bad:.3g} m; a foot movement must be "
+        shown = f"{bad:.3g}" if f"{bad:.3g}" not in (f"{low:g}", f"{high:g}") else repr(bad)
+        raise field_error(FeatureError, "f", f"has length {shown} m; a foot movement must be "
                                              f"{low:g} to {high:g} m long")
     return arr.astype(np.float32)
 
