@@ -168,7 +168,7 @@ def trials_c(options: BenchOptions) -> list:
     from foothold import sim, trials
 
     n = options.batch or (32 if options.quick else 256)
-    repeats = options.repeats or (1 if options.quick else 3)
+    repeats = options.repeats or (3 if options.quick else 5)  # in turn, median of each: one pair is noise
     config = trials.TrialConfig(backend="c").with_overrides(**options.overrides)
     batch = trials.validate_batch(trial_batch(n))
     tic = time.perf_counter()
