@@ -2,14 +2,20 @@
 without XLA's deterministic GPU ops: times and a hash of the recording (physics.md §6, "Tried and
 not adopted").
 
-    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,while_nodet,fixed_nodet} N
+    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gather}[_nodet] N
 
 ``fixed`` runs ``mujoco.mjx._src.solver.solve`` with its ``while_loop`` replaced by a
 ``fori_loop`` of ``opt.iterations`` steps in which worlds that are done keep their state (what
 a vmapped while loop does to them), so the bits are MJX's, and XLA sees a loop of known trip
 count, whose condition need not be read back to the host every iteration. ``*_nodet`` leaves out
 ``--xla_gpu_deterministic_ops`` (which the sweeps set, ``collect.request_deterministic_xla``).
-Prints one JSON line and appends it to ``$OUT/solver.jsonl``.
+``gather`` (MJX's while loop) replaces the ``jax.ops.segment_sum`` of MJX's ``scan.body_tree``
+(the sums from child bodies to their parents) with fixed gathers and adds: the indices are
+static, so each parent's sum is a gather per child slot and a chain of adds, with no scatter.
+On the stance trials' ``mjx.step`` that leaves 18 of 82 scatter-adds (130 scatters in all before,
+66 after, counted in the lowered StableHLO on the CPU); the sums' order changes, so the bits
+do. Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
+``$OUT/rec_<variant>_<N>.npz`` for comparing variants.
 """
 import sys, time, os, hashlib, json  # noqa: E401
 variant, n = sys.argv[1], int(sys.argv[2])
@@ -46,8 +52,37 @@ def solve_fixed(m, d):
     ctx = jax.lax.fori_loop(0, m.opt.iterations, step, ctx)
     return d.tree_replace({'qfrc_constraint': ctx.qfrc_constraint, 'qacc': ctx.qacc, '_impl.efc_force': ctx.efc_force})
 
+def fixed_segment_sum(x, ids, num_segments):
+    """jax.ops.segment_sum(x, ids, num_segments) for static numpy ``ids`` (out-of-range ids
+    dropped, as segment_sum does) by gathers and adds in a fixed order: no scatter."""
+    import numpy as np
+    ids = np.asarray(ids)
+    rows = [[i for i, seg in enumerate(ids) if seg == k] for k in range(num_segments)]
+    width = max([len(r) for r in rows] + [1])
+    table = np.full((num_segments, width), x.shape[0], np.int32)  # x.shape[0]: a row of zeros
+    for k, r in enumerate(rows):
+        table[k, :len(r)] = r
+    padded = jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)])
+    out = padded[table[:, 0]]
+    for j in range(1, width):
+        out = out + padded[table[:, j]]
+    return out
+
+class _OpsWithFixedSegmentSum:
+    segment_sum = staticmethod(fixed_segment_sum)
+    def __getattr__(self, name):
+        return getattr(jax.ops, name)
+
+class _JaxForScan:  # what mujoco.mjx._src.scan sees as ``jax``: jax itself but for ops.segment_sum
+    ops = _OpsWithFixedSegmentSum()
+    def __getattr__(self, name):
+        return getattr(jax, name)
+
 if variant.startswith("fixed"):
     S.solve = solve_fixed
+if variant.startswith("gather"):
+    from mujoco.mjx._src import scan as _scan
+    _scan.jax = _JaxForScan()
 if not variant.endswith("nodet"):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_deterministic_ops=true").strip()
 import numpy as np
@@ -61,7 +96,10 @@ t = time.perf_counter(); rec = trials.rollout(model, hfield, plan, config, qvel0
 t = time.perf_counter(); rec = trials.rollout(model, hfield, plan, config, qvel0); run = time.perf_counter() - t
 h = hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in rec)).hexdigest()[:16]
 out = dict(variant=variant, n=n, first_s=round(first, 2), run_s=round(run, 3), env_steps_per_s=round(n * 950 / run),
-           hash=h, finite=int(np.sum(rec.finite)), device=str(jax.devices()[0].device_kind))
+           hash=h, finite=int(np.sum(rec.finite)), slide_path_sum=float(np.nansum(rec.slide_path)),
+           device=str(jax.devices()[0].device_kind))
 print(json.dumps(out))
-with open(os.path.join(os.environ.get("OUT", "/tmp"), "solver.jsonl"), "a") as f:
+folder = os.environ.get("OUT", "/tmp")
+with open(os.path.join(folder, "solver.jsonl"), "a") as f:
     f.write(json.dumps(out) + "\n")
+np.savez_compressed(os.path.join(folder, f"rec_{variant}_{n}.npz"), **rec._asdict())
