@@ -260,3 +260,6 @@ def test_prepare_trials_builds_nothing_for_mujoco_c():
     assert trials.prepare_trials(4, config) is None
     with pytest.raises(ValueError, match="MuJoCo C needs none"):
         sim.prepare_mjx(trials.world_model(config), 4, 950, trials.trial_marks(config), config.sim, backend="c")
+    mjx = trials.TrialConfig(backend="mjx")
+    with pytest.raises(ValueError, match="fall outside the 950 steps"):  # before anything is built
+        sim.prepare_mjx(trials.world_model(mjx), 4, 950, (0, 950), mjx.sim)

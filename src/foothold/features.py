@@ -189,15 +189,15 @@ def _is_traced(*xs) -> bool:
 F_NORM_RANGE = (1e-6, 10.0)  # m: a foot movement K3 can take a direction from, in float32
 
 
-def _lengths(arr: np.ndarray) -> np.ndarray:
+def _lengths(arr: np.ndarray, bounds: tuple[float, ...]) -> np.ndarray:
     """|v| of each 3-vector of ``arr`` (float64), without overflow or underflow, and correctly
-    rounded where it lies within a few ulps of a bound of :data:`F_NORM_RANGE`: there the scaled
-    norm's last bit decides acceptance, so those few lengths are taken again with ``math.hypot``."""
+    rounded where it lies within a few ulps of one of ``bounds``: there the scaled norm's last
+    bit decides acceptance, so those few lengths are taken again with ``math.hypot``."""
     scale = np.abs(arr).max(axis=-1)  # |f| = scale * |f / scale|: no overflow, no underflow
     norm = scale * np.linalg.norm(arr / np.where(scale > 0, scale, 1.0)[..., None], axis=-1)
     flat, vectors = np.array(norm, np.float64).reshape(-1), arr.reshape(-1, 3)
     near = np.zeros(flat.shape, bool)
-    for bound in F_NORM_RANGE:
+    for bound in bounds:
         near |= np.abs(flat - bound) <= 8 * np.spacing(bound)
     for i in np.flatnonzero(near):
         flat[i] = math.hypot(*vectors[i].tolist())
@@ -218,12 +218,14 @@ def check_f(f, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise field_error(FeatureError, "f", "holds NaN/Inf")
     low, high = F_NORM_RANGE
-    norm = _lengths(arr)
+    norm = _lengths(arr, F_NORM_RANGE)
     if np.any(norm == 0):
         raise field_error(FeatureError, "f", "= 0 has no direction: K3 is undefined")
     if np.any((norm < low) | (norm > high)):
         bad = float(norm[(norm < low) | (norm > high)].flat[0])
-        shown = f"{bad:.3g}" if f"{bad:.3g}" not in (f"{low:g}", f"{high:g}") else repr(bad)
+        shown = f"{bad:.3g}"
+        if shown in (f"{low:g}", f"{high:g}"):  # three digits would show the bound itself
+            shown = repr(bad)
         raise field_error(FeatureError, "f", f"has length {shown} m; a foot movement must be "
                                              f"{low:g} to {high:g} m long")
     return arr.astype(np.float32)

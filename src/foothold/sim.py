@@ -229,15 +229,26 @@ def simulate_async(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray,
     check_model_config(model, config)
     ctrl = np.asarray(ctrl, np.float32)
     n_world, n_steps, _ = ctrl.shape
-    marks = tuple(int(k) for k in marks)
-    if any(k < 0 or k >= n_steps for k in marks):
-        raise ValueError(f"marks {marks} fall outside the {n_steps} steps")
+    marks = _checked_marks(marks, n_steps)
     if hfield.shape != (n_world, model.nhfielddata):
         raise ValueError(f"hfield data must be ({n_world}, {model.nhfielddata}), got {hfield.shape}")
     if backend == "c":  # run when its result is asked for: the caller's host work comes first
         return PendingRecording(lambda: _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks))
-    return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl="jax" if backend == "mjx" else "warp",
+    return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl=_mjx_impl(backend),
                          contacts=config.mjx_contacts, collider=config.mjx_collider)
+
+
+def _checked_marks(marks, n_steps: int) -> tuple[int, ...]:
+    """The recorded steps as ints; ValueError for one outside the ``n_steps`` steps."""
+    marks = tuple(int(k) for k in marks)
+    if any(k < 0 or k >= n_steps for k in marks):
+        raise ValueError(f"marks {marks} fall outside the {n_steps} steps")
+    return marks
+
+
+def _mjx_impl(backend: str) -> str:
+    """MJX's ``impl`` of a resolved MJX backend: "jax" for MJX-JAX, "warp" for MJX-Warp."""
+    return "jax" if backend == "mjx" else "warp"
 
 
 def check_model_config(model: mujoco.MjModel, config: SimConfig) -> None:
@@ -417,12 +428,11 @@ def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[
     if backend == "c":
         raise ValueError("prepare_mjx builds MJX programs; MuJoCo C needs none")
     check_model_config(model, config)
-    marks = tuple(int(k) for k in marks)
+    marks = _checked_marks(marks, n_steps)
     mesh = devices.batch_mesh()
     chunk = _mjx_chunk(n_world, config.mjx_collider, mesh)
-    impl = "jax" if backend == "mjx" else "warp"
-    return _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, impl, config.mjx_contacts,
-                                config.mjx_collider, mesh)
+    return _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, _mjx_impl(backend),
+                                config.mjx_contacts, config.mjx_collider, mesh)
 
 
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,

@@ -86,7 +86,7 @@ def run(batch: Batch, config: walk.WalkConfig, scorers: Sequence = (), *, progre
     prepared = _prepare(batch, config, config.seed)
     if backend == "c":
         return _run_c(prepared, batch, config, arrays, progress)
-    return _run_mjx(prepared, batch, config, arrays, impl="jax" if backend == "mjx" else "warp")
+    return _run_mjx(prepared, batch, config, arrays, impl=sim._mjx_impl(backend))
 
 
 # --- MJX ---------------------------------------------------------------------------------------
