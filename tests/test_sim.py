@@ -75,11 +75,11 @@ def test_each_world_has_its_own_terrain(model):
     np.testing.assert_allclose(rec.feet[1, 0, :, 2] - rec.feet[0, 0, :, 2], 0.02, atol=2e-4)
 
 
-def test_mujoco_c_recordings_do_not_depend_on_the_chunking(model):
-    """Chunks are simulated while the previous chunk's recording is made in a host thread: one
-    chunk, chunks of two and of one give the same physics bytes, in the worlds' order. The slides
-    come from one XLA call per chunk, which XLA:CPU vectorises by the chunk's size: they agree to
-    round-off (the quick sweep's shards are byte-identical at chunks of 64 and 128)."""
+def test_mujoco_c_recordings_do_not_depend_on_the_calls_or_threads(model):
+    """Worker threads take batches of worlds from a shared list and record each batch as soon
+    as it is simulated: one call, calls of two or of one world, and one to three threads give
+    the same bytes in the worlds' order (a single world's slides are made as a pair, since
+    XLA:CPU compiles a batch of one to other round-off)."""
     q = robot.stand_pose()
     heights = np.zeros((5, 73, 73), np.float32)
     heights[:, 30:45, 30:45] = np.linspace(0.0, 0.02, 5)[:, None, None]  # each world its own
@@ -87,15 +87,35 @@ def test_mujoco_c_recordings_do_not_depend_on_the_chunking(model):
     qpos0[:, 2] += np.linspace(0.0, 0.02, 5)
     ctrl = np.tile(q, (5, 120, 1)) + np.linspace(0.0, 0.2, 120)[None, :, None] * (np.arange(18) % 3 == 1)
     args = (model, sim.hfield_batch(heights), qpos0, np.zeros((5, model.nv)), ctrl.astype(np.float32), (40, 119))
-    whole = sim._simulate_c(*args, chunk=5)
-    for chunk in (2, 1):
-        parts = sim._simulate_c(*args, chunk=chunk)
+    whole = sim._simulate_c(*args, chunk=5, threads=1)
+    for chunk, threads in ((2, 2), (1, 3), (1, 1)):
+        parts = sim._simulate_c(*args, chunk=chunk, threads=threads)
         for name, a, b in zip(whole._fields, whole, parts):
-            if name.startswith("slide"):
-                np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-12, err_msg=f"{chunk} {name}")
-            else:
-                assert np.array_equal(a, b, equal_nan=True), (chunk, name)
+            assert np.array_equal(a, b, equal_nan=True), (chunk, threads, name)
     assert np.abs(whole.slide_path).max() > 0  # the feet moved: the slides were recorded
+
+
+def test_mujoco_c_calls_cover_the_batch_and_shrink_towards_its_end():
+    for n, threads in ((1, 2), (3, 2), (5, 1), (32, 2), (257, 2), (1400, 16), (5600, 2)):
+        calls = sim._c_calls(n, threads)
+        assert calls[0][0] == 0 and calls[-1][1] == n
+        assert all(a[1] == b[0] for a, b in zip(calls, calls[1:]))  # in order, no gap, no overlap
+        sizes = [b - a for a, b in calls]
+        assert max(sizes) <= sim.C_CHUNK + sim.C_MIN_CALL - 1
+        assert min(sizes) >= min(n, sim.C_MIN_CALL)
+        assert all(a >= b for a, b in zip(sizes[:-1], sizes[1:-1]))  # shrinking, but for the rest
+        if n >= 256:
+            assert max(sizes[-3:]) < 2 * sim.C_MIN_CALL
+
+
+def test_mujoco_c_worker_error_surfaces(model):
+    """An engine error in one worker thread reaches the caller (and stops the other workers)."""
+    q = robot.stand_pose()
+    qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT, 1, 0, 0, 0, q], (8, 1))
+    ctrl = np.tile(q, (8, 20, 1)).astype(np.float32)
+    with pytest.raises(ValueError):  # start poses of the wrong size, refused in a worker
+        sim._simulate_c(model, sim.hfield_batch(np.zeros((8, 73, 73), np.float32)), qpos0[:, :-1],
+                        np.zeros((8, model.nv)), ctrl, (19,), chunk=2, threads=2)
 
 
 def test_hfield_batch_fixed_vertical_map():

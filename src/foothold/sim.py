@@ -268,38 +268,81 @@ def check_model_config(model: mujoco.MjModel, config: SimConfig) -> None:
 
 # --- MuJoCo C --------------------------------------------------------------------------------
 
-C_CHUNK = 64  # worlds per mujoco.rollout call: the MjModel copies and recordings of one call
+C_CHUNK = 64  # the most worlds per mujoco.rollout call (one MjModel copy each, one recording per call)
+C_MIN_CALL = 4  # the fewest, but where the batch itself is smaller
 
 
-def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK) -> Recording:
-    """Chunk by chunk: while ``mujoco.rollout`` (which runs without the GIL) simulates chunk k,
-    one host thread turns chunk k - 1's recording into slides and marks and builds chunk
-    k + 1's worlds, so only the first chunk's worlds and the last chunk's recording are not
-    hidden behind the engine (docs/design/physics.md §3)."""
+def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
+                threads: int | None = None) -> Recording:
+    """One worker thread per core, each with its own MjData, takes the next batch of worlds
+    from a shared list, builds their MjModel copies, simulates them (``mujoco.rollout`` runs
+    without the GIL) and turns its recording into slides and marks, then takes the next. The
+    batches shrink towards the end (:func:`_c_calls`), so the cores finish together, and the
+    host work of one core overlaps the engine on the others instead of taking a core from
+    them (docs/design/physics.md §3). A world's bits depend neither on its batch nor on the
+    thread that ran it."""
+    import queue
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     from mujoco import rollout
+    from tqdm import tqdm
 
     n_world = ctrl.shape[0]
-    datas = [mujoco.MjData(model) for _ in range(os.cpu_count() or 1)]
+    threads = threads or os.cpu_count() or 1
     layout = contact.c_sensor_layout(model)
     marks_arr = np.asarray(marks)
-    parts = []
-    with ThreadPoolExecutor(1) as host:
-        worlds = lambda a: host.submit(c_worlds, model, hfield, qpos0, qvel0, a, min(a + chunk, n_world))  # noqa: E731
-        upcoming = worlds(0)
-        for start in _chunks(n_world, chunk, "MuJoCo C rollout"):
-            stop = min(start + chunk, n_world)
-            models, states = upcoming.result()
-            if stop < n_world:
-                upcoming = worlds(stop)
-            # every world starts with a cold solver (as mj_resetData leaves it): the thread's MjData
-            # would otherwise carry the last world's warmstart into the next one
-            state, sensordata = rollout.rollout(models, datas, states, ctrl[start:stop].astype(np.float64),
-                                                initial_warmstart=np.zeros((stop - start, model.nv)))
-            parts.append(host.submit(_c_recording, state, sensordata, model, layout, marks_arr))
-        parts = [p.result() for p in parts]
+    calls = _c_calls(n_world, threads, chunk)
+    todo = queue.SimpleQueue()
+    for i in range(len(calls)):
+        todo.put(i)
+    parts: list = [None] * len(calls)
+    failed = threading.Event()
+    bar = tqdm(total=n_world, desc="MuJoCo C rollout", unit="world", disable=n_world <= chunk, leave=False)
+
+    def worker():
+        data = mujoco.MjData(model)
+        try:
+            while not failed.is_set():
+                try:
+                    i = todo.get_nowait()
+                except queue.Empty:
+                    return
+                start, stop = calls[i]
+                models, states = c_worlds(model, hfield, qpos0, qvel0, start, stop)
+                # every world starts with a cold solver (as mj_resetData leaves it): the thread's
+                # MjData would otherwise carry the last world's warmstart into the next one
+                state, sensordata = rollout.rollout(models, data, states, ctrl[start:stop].astype(np.float64),
+                                                    initial_warmstart=np.zeros((stop - start, model.nv)))
+                parts[i] = _c_recording(state, sensordata, model, layout, marks_arr)
+                bar.update(stop - start)
+        except BaseException:
+            failed.set()  # the other workers stop after their current call
+            raise
+
+    try:
+        with ThreadPoolExecutor(threads, thread_name_prefix="foothold-c") as pool:
+            for future in [pool.submit(worker) for _ in range(threads)]:
+                future.result()
+    finally:
+        bar.close()
     return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
+
+
+def _c_calls(n_world: int, threads: int, chunk: int = C_CHUNK) -> list[tuple[int, int]]:
+    """(start, stop) of the rollout calls of :func:`_simulate_c`, in order: each takes half of
+    one thread's share of the worlds left, within ``C_MIN_CALL`` to ``chunk`` worlds, so the
+    calls that end the batch are small and no core waits long for another's last one; a rest
+    smaller than ``C_MIN_CALL`` joins the call before it."""
+    calls, start = [], 0
+    while start < n_world:
+        left = n_world - start
+        size = min(chunk, max(C_MIN_CALL, -(-left // (2 * threads))))
+        if left - size < C_MIN_CALL:
+            size = left
+        calls.append((start, start + size))
+        start += size
+    return calls
 
 
 def c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int) -> tuple[list, np.ndarray]:
@@ -321,7 +364,10 @@ def c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int) -> tuple[list, 
 
 
 def _c_recording(state, sensordata, model, layout, marks) -> Recording:
-    """One chunk's :class:`Recording` from ``mujoco.rollout``'s states and sensor data."""
+    """One call's :class:`Recording` from ``mujoco.rollout``'s states and sensor data."""
+    if state.shape[0] == 1:  # XLA:CPU compiles the slides of a single world to other round-off
+        pair = _c_recording(np.repeat(state, 2, axis=0), np.repeat(sensordata, 2, axis=0), model, layout, marks)
+        return Recording(*(f[:1] for f in pair))
     qpos = state[:, :, 1:1 + model.nq]  # FULLPHYSICS starts with time, then qpos
     finite = np.all(np.isfinite(state), axis=(1, 2))
     trunk_z = qpos[:, :, 2]
