@@ -2,7 +2,7 @@
 without XLA's deterministic GPU ops: times and a hash of the recording (physics.md §6, "Tried and
 not adopted").
 
-    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gather}[_nodet] N
+    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gather,quat,gather_quat}[_nodet] N
 
 ``fixed`` runs ``mujoco.mjx._src.solver.solve`` with its ``while_loop`` replaced by a
 ``fori_loop`` of ``opt.iterations`` steps in which worlds that are done keep their state (what
@@ -14,7 +14,8 @@ count, whose condition need not be read back to the host every iteration. ``*_no
 static, so each parent's sum is a gather per child slot and a chain of adds, with no scatter.
 On the stance trials' ``mjx.step`` that leaves 18 of 82 scatter-adds (130 scatters in all before,
 66 after, counted in the lowered StableHLO on the CPU); the sums' order changes, so the bits
-do. Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
+do. ``quat`` builds MJX's hinge quaternions (``math.axis_angle_to_quat``, ``jp.insert``, which
+lowers to a scatter) with a concatenate: the same numbers, no scatter. Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
 ``$OUT/rec_<variant>_<N>.npz`` for comparing variants.
 """
 import sys, time, os, hashlib, json  # noqa: E401
@@ -80,9 +81,16 @@ class _JaxForScan:  # what mujoco.mjx._src.scan sees as ``jax``: jax itself but 
 
 if variant.startswith("fixed"):
     S.solve = solve_fixed
-if variant.startswith("gather"):
+if "gather" in variant:
     from mujoco.mjx._src import scan as _scan
     _scan.jax = _JaxForScan()
+if "quat" in variant:
+    from mujoco.mjx._src import math as _math
+
+    def _axis_angle_to_quat(axis, angle):  # MJX's, with a concatenate for jp.insert(axis * s, 0, c)
+        s, c = jnp.sin(angle * 0.5), jnp.cos(angle * 0.5)
+        return jnp.concatenate([c[None], axis * s])
+    _math.axis_angle_to_quat = _axis_angle_to_quat
 if not variant.endswith("nodet"):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_deterministic_ops=true").strip()
 import numpy as np

@@ -142,8 +142,9 @@ def trial_batch(n: int, seed: int = 0):
 
 
 def _bare_rollout(model, hfield, plan, qvel0) -> Callable[[], Any]:
-    """``mujoco.rollout`` alone on the worlds of a planned batch, with the threads and the
-    chunks of ``sim._simulate_c`` (one MjModel copy per world, one MjData per core)."""
+    """``mujoco.rollout`` alone on the worlds of a planned batch, prepared beforehand (one
+    MjModel copy per world): calls of ``sim.C_CHUNK`` worlds over one MjData per core, faster
+    here than one call over all (docs/design/physics.md §6)."""
     import mujoco
     from mujoco import rollout
 
