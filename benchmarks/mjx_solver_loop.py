@@ -1,21 +1,17 @@
 """MJX physics of the stance trials with MJX's Newton solver loop or a fixed-count one, with or
-without XLA's deterministic GPU ops: times and a hash of the recording (physics.md §6, "Tried and
-not adopted").
+without MJX's tree sums and hinge quaternions as gathers, with or without XLA's deterministic
+GPU ops: times and a hash of the recording (physics.md §6).
 
-    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gather,quat,gather_quat}[_nodet] N
+    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gathers}[_nodet] N
 
 ``fixed`` runs ``mujoco.mjx._src.solver.solve`` with its ``while_loop`` replaced by a
 ``fori_loop`` of ``opt.iterations`` steps in which worlds that are done keep their state (what
 a vmapped while loop does to them), so the bits are MJX's, and XLA sees a loop of known trip
-count, whose condition need not be read back to the host every iteration. ``*_nodet`` leaves out
+count, whose condition need not be read back to the host every iteration. ``gathers`` (MJX's
+while loop) runs the trials with ``SimConfig.mjx_gathers`` (``foothold.mjx_gathers``: 13 of
+``mjx.step``'s 65 scatters left; other round-off, so other bits). ``*_nodet`` leaves out
 ``--xla_gpu_deterministic_ops`` (which the sweeps set, ``collect.request_deterministic_xla``).
-``gather`` (MJX's while loop) replaces the ``jax.ops.segment_sum`` of MJX's ``scan.body_tree``
-(the sums from child bodies to their parents) with fixed gathers and adds: the indices are
-static, so each parent's sum is a gather per child slot and a chain of adds, with no scatter.
-On the stance trials' ``mjx.step`` that leaves 18 of 82 scatter-adds (130 scatters in all before,
-66 after, counted in the lowered StableHLO on the CPU); the sums' order changes, so the bits
-do. ``quat`` builds MJX's hinge quaternions (``math.axis_angle_to_quat``, ``jp.insert``, which
-lowers to a scatter) with a concatenate: the same numbers, no scatter. Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
+Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
 ``$OUT/rec_<variant>_<N>.npz`` for comparing variants.
 """
 import sys, time, os, hashlib, json  # noqa: E401
@@ -53,49 +49,13 @@ def solve_fixed(m, d):
     ctx = jax.lax.fori_loop(0, m.opt.iterations, step, ctx)
     return d.tree_replace({'qfrc_constraint': ctx.qfrc_constraint, 'qacc': ctx.qacc, '_impl.efc_force': ctx.efc_force})
 
-def fixed_segment_sum(x, ids, num_segments):
-    """jax.ops.segment_sum(x, ids, num_segments) for static numpy ``ids`` (out-of-range ids
-    dropped, as segment_sum does) by gathers and adds in a fixed order: no scatter."""
-    import numpy as np
-    ids = np.asarray(ids)
-    rows = [[i for i, seg in enumerate(ids) if seg == k] for k in range(num_segments)]
-    width = max([len(r) for r in rows] + [1])
-    table = np.full((num_segments, width), x.shape[0], np.int32)  # x.shape[0]: a row of zeros
-    for k, r in enumerate(rows):
-        table[k, :len(r)] = r
-    padded = jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)])
-    out = padded[table[:, 0]]
-    for j in range(1, width):
-        out = out + padded[table[:, j]]
-    return out
-
-class _OpsWithFixedSegmentSum:
-    segment_sum = staticmethod(fixed_segment_sum)
-    def __getattr__(self, name):
-        return getattr(jax.ops, name)
-
-class _JaxForScan:  # what mujoco.mjx._src.scan sees as ``jax``: jax itself but for ops.segment_sum
-    ops = _OpsWithFixedSegmentSum()
-    def __getattr__(self, name):
-        return getattr(jax, name)
-
 if variant.startswith("fixed"):
     S.solve = solve_fixed
-if "gather" in variant:
-    from mujoco.mjx._src import scan as _scan
-    _scan.jax = _JaxForScan()
-if "quat" in variant:
-    from mujoco.mjx._src import math as _math
-
-    def _axis_angle_to_quat(axis, angle):  # MJX's, with a concatenate for jp.insert(axis * s, 0, c)
-        s, c = jnp.sin(angle * 0.5), jnp.cos(angle * 0.5)
-        return jnp.concatenate([c[None], axis * s])
-    _math.axis_angle_to_quat = _axis_angle_to_quat
 if not variant.endswith("nodet"):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_deterministic_ops=true").strip()
 import numpy as np
 from foothold import trials, sim, bench_stages
-config = trials.TrialConfig(backend="mjx")
+config = trials.TrialConfig(backend="mjx").with_overrides(mjx_gathers=variant.startswith("gathers"))
 batch = trials.validate_batch(bench_stages.trial_batch(n))
 model = trials.world_model(config)
 plan = trials.plan_trials(batch, config)

@@ -250,15 +250,16 @@ class MJXChangedError(RuntimeError):
     the source of a private function the colliders rely on differs."""
 
 
-def fingerprint() -> dict[str, str]:
-    """sha256 (16 hex digits) of the source of each function named in AUDITED_FINGERPRINT, as
-    found in the installed mujoco-mjx."""
+def fingerprint(names=None, modules=None) -> dict[str, str]:
+    """sha256 (16 hex digits) of the source of each function named in ``names`` (default
+    AUDITED_FINGERPRINT: ``module.function`` of ``mujoco.mjx._src``), as found in the installed
+    mujoco-mjx; ``modules`` maps the module names used to the modules."""
     import hashlib
     import inspect
 
-    modules = {"collision_convex": collision_convex, "collision_driver": collision_driver, "math": math}
+    modules = modules or {"collision_convex": collision_convex, "collision_driver": collision_driver, "math": math}
     found = {}
-    for name in AUDITED_FINGERPRINT:
+    for name in AUDITED_FINGERPRINT if names is None else names:
         module, _, attr = name.partition(".")
         fn = getattr(modules[module], attr, None)
         if fn is None:

@@ -86,6 +86,7 @@ class SimConfig:
     joint_limits: bool = True  # False drops the 18 joint-limit rows from the constraint problem
     mjx_contacts: int = 4  # contacts per foot in MJX-JAX (4 or 2, foothold.mjx_collision); C: its own
     mjx_collider: str = "prisms"  # MJX-JAX sphere-hfield test: "prisms" (MJX's, fixed) or "surface"
+    mjx_gathers: bool = False  # MJX-JAX tree sums and hinge quaternions without scatters (foothold.mjx_gathers)
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
@@ -100,6 +101,9 @@ class SimConfig:
             raise ValueError(f"mjx_contacts must be 2 or 4, got {self.mjx_contacts}")
         if self.mjx_collider not in ("prisms", "surface"):
             raise ValueError(f"mjx_collider must be 'prisms' or 'surface', got {self.mjx_collider!r}")
+        if isinstance(self.mjx_gathers, str) or self.mjx_gathers not in (True, False):
+            raise ValueError(f"mjx_gathers must be True or False (or 1 or 0), got {self.mjx_gathers!r}")
+        object.__setattr__(self, "mjx_gathers", bool(self.mjx_gathers))  # --set mjx_gathers=1 hashes as True
         if self.solref[0] < 2 * self.dt:
             raise ValueError(f"solref time constant {self.solref[0]} s is below 2 dt = {2 * self.dt} s")
 
@@ -235,7 +239,7 @@ def simulate_async(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray,
     if backend == "c":  # run when its result is asked for: the caller's host work comes first
         return PendingRecording(lambda: _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks))
     return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl=_mjx_impl(backend),
-                         contacts=config.mjx_contacts, collider=config.mjx_collider)
+                         contacts=config.mjx_contacts, collider=config.mjx_collider, gathers=config.mjx_gathers)
 
 
 def _checked_marks(marks, n_steps: int) -> tuple[int, ...]:
@@ -478,11 +482,11 @@ def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[
     mesh = devices.batch_mesh()
     chunk = _mjx_chunk(n_world, config.mjx_collider, mesh)
     return _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, _mjx_impl(backend),
-                                config.mjx_contacts, config.mjx_collider, mesh)
+                                config.mjx_contacts, config.mjx_collider, mesh, gathers=config.mjx_gathers)
 
 
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
-                  collider: str = "prisms") -> PendingRecording:
+                  collider: str = "prisms", gathers: bool = False) -> PendingRecording:
     """Dispatches the batch in chunks over the batch mesh of every local device
     (``foothold.devices``): a chunk is ``devices.device_batch`` worlds per device (on XLA:CPU at
     most ``MJX_CPU_CHUNK[collider]``), the last one padded with copies of the last world so
@@ -502,7 +506,7 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
               for start in range(0, n_world, chunk)}
 
     def run() -> Recording:
-        runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh)
+        runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh, gathers=gathers)
         parts = []
         for start in _chunks(n_world, chunk, "MJX rollout"):
             out = runner(*placed.pop(start))  # the chunk's inputs are freed once it has run
@@ -538,7 +542,7 @@ _RUNNERS: dict = {}
 
 
 def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
-                collider: str = "prisms", mesh=None):
+                collider: str = "prisms", mesh=None, *, gathers: bool = False):
     """Batched rollout for one (model, shape, collider, mesh) signature, traced and compiled
     once per process ahead of its first call (``jit(...).lower(...).compile()``, so that
     :func:`prepare_mjx` can build it before any input exists); its inputs and outputs are split
@@ -547,22 +551,25 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     from foothold import devices
 
     mesh = devices.batch_mesh() if mesh is None else mesh
-    key = (id(model), n_steps, marks, batch, impl, contacts, collider, devices.mesh_key(mesh))
+    gathers = bool(gathers) and impl == "jax"  # MJX-Warp has its own kernels
+    key = (id(model), n_steps, marks, batch, impl, contacts, collider, gathers, devices.mesh_key(mesh))
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
     import jax.numpy as jnp
 
-    from foothold import mjx_collision
+    from foothold import mjx_collision, mjx_gathers
 
     if impl == "jax":
         mjx_collision.check_mjx()  # before any tracing: refuses an MJX whose private functions changed
+    if gathers:
+        mjx_gathers.check_mjx()
     sharding = devices.batch_sharding(mesh)
     shapes = ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))
     specs = [jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding) for shape in shapes]
     program = _kept_program(
-        lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh), specs,
-        ("rollout", n_steps, marks, batch, impl, contacts, collider), model, mesh)
+        lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, gathers), specs,
+        ("rollout", n_steps, marks, batch, impl, contacts, collider, gathers), model, mesh)
     compiled = program.lower(*specs).compile()
 
     def run(*inputs) -> Recording:
@@ -572,14 +579,15 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     return run
 
 
-def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, contacts: int, collider: str, mesh):
+def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, contacts: int, collider: str, mesh,
+                     gathers: bool = False):
     """The jitted batched rollout of :func:`_mjx_runner` (a tuple of :class:`Recording`'s
     fields out), split over ``mesh``."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from foothold import devices, mjx_collision
+    from foothold import devices, mjx_collision, mjx_gathers
 
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
@@ -636,7 +644,7 @@ def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, con
     def run(hfield_data, qpos0, qvel0, ctrl):
         # MJX reads its collider table while tracing: ours for this trace only, then MJX's again
         scope = mjx_collision.use(contacts, collider) if impl == "jax" else contextlib.nullcontext()
-        with scope:  # one Model whose hfield_data carries the batch axis; every other leaf is shared
+        with scope, mjx_gathers.use(gathers):  # one Model whose hfield_data carries the batch axis; the rest is shared
             return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
     return devices.batch_map(run, mesh)  # each device rolls out its slice of the batch
