@@ -164,3 +164,26 @@ def test_the_robot_carries_the_foot_sensors():
     np.testing.assert_allclose(data.sensordata[layout["pos"]], data.site_xpos[sim.foot_site_ids(model)])
     assert np.all(data.sensordata[layout["found"]] >= 1)
     np.testing.assert_allclose(-data.sensordata[layout["normal"]], np.tile([0, 0, 1.0], (6, 1)), atol=1e-6)
+
+
+def test_c_slip_velocity_of_a_world_does_not_depend_on_its_batch():
+    """One world alone gives the bytes it gives inside a batch (XLA:CPU compiles a batch of one
+    to other round-off, so a single world runs as a pair), and so does the hold's carry."""
+    import jax
+
+    from foothold import trials
+
+    model = trials.world_model(trials.TrialConfig(backend="c"))
+    layout = contact.c_sensor_layout(model)
+    rng = np.random.default_rng(3)
+    sensordata = rng.normal(0.0, 0.05, (5, 300, model.nsensordata))
+    sensordata[..., layout["found"]] = rng.random((5, 300, 6)) < 0.8
+    whole, held = contact.c_slip_velocity(sensordata, layout, model.opt.timestep)
+    for w in range(5):
+        alone, held_alone = contact.c_slip_velocity(sensordata[w:w + 1], layout, model.opt.timestep)
+        assert np.array_equal(alone, whole[w:w + 1]), w
+        for a, b in zip(jax.tree_util.tree_leaves(held_alone), jax.tree_util.tree_leaves(held)):
+            assert np.array_equal(np.asarray(a), np.asarray(b)[w:w + 1]), w
+        again, _ = contact.c_slip_velocity(sensordata[w:w + 1], layout, model.opt.timestep, held_alone)
+        both, _ = contact.c_slip_velocity(sensordata, layout, model.opt.timestep, held)
+        assert np.array_equal(again, both[w:w + 1]), w

@@ -78,8 +78,8 @@ def test_each_world_has_its_own_terrain(model):
 def test_mujoco_c_recordings_do_not_depend_on_the_calls_or_threads(model):
     """Worker threads take batches of worlds from a shared list and record each batch as soon
     as it is simulated: one call, calls of two or of one world, and one to three threads give
-    the same bytes in the worlds' order (a single world's slides are made as a pair, since
-    XLA:CPU compiles a batch of one to other round-off)."""
+    the same bytes in the worlds' order (contact.c_slip_velocity runs a single world as a
+    pair, since XLA:CPU compiles a batch of one to other round-off)."""
     q = robot.stand_pose()
     heights = np.zeros((5, 73, 73), np.float32)
     heights[:, 30:45, 30:45] = np.linspace(0.0, 0.02, 5)[:, None, None]  # each world its own

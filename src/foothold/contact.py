@@ -119,7 +119,12 @@ def _c_slip(found, normal, vel, angvel, held, steps):
 def c_slip_velocity(sensordata: np.ndarray, layout: dict[str, np.ndarray], dt: float,
                     held: Held | None = None) -> tuple[np.ndarray, Held]:
     """(B, T, n, 3) sliding velocities from MuJoCo C sensor data ``(B, T, nsensordata)``, and
-    the hold's carry after them: pass it back to continue the same worlds' series."""
+    the hold's carry after them: pass it back to continue the same worlds' series. A world's
+    bits do not depend on the batch it comes in."""
+    if sensordata.shape[0] == 1:  # XLA:CPU compiles a batch of one world to other round-off: run it as a pair
+        pair = None if held is None else jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), 2, axis=0), held)
+        out, pair = c_slip_velocity(np.repeat(sensordata, 2, axis=0), layout, dt, pair)
+        return out[:1], jax.tree_util.tree_map(lambda x: x[:1], pair)
     # numpy in, one jitted call: no eager jnp operations per call (a walk makes one call per tick)
     as32 = lambda k: np.asarray(sensordata[..., layout[k]], np.float32)  # noqa: E731
     found = sensordata[..., layout["found"]] > 0

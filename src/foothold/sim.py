@@ -369,9 +369,6 @@ def c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int) -> tuple[list, 
 
 def _c_recording(state, sensordata, model, layout, marks) -> Recording:
     """One call's :class:`Recording` from ``mujoco.rollout``'s states and sensor data."""
-    if state.shape[0] == 1:  # XLA:CPU compiles the slides of a single world to other round-off
-        pair = _c_recording(np.repeat(state, 2, axis=0), np.repeat(sensordata, 2, axis=0), model, layout, marks)
-        return Recording(*(f[:1] for f in pair))
     qpos = state[:, :, 1:1 + model.nq]  # FULLPHYSICS starts with time, then qpos
     finite = np.all(np.isfinite(state), axis=(1, 2))
     trunk_z = qpos[:, :, 2]
