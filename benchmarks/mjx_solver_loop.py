@@ -2,7 +2,7 @@
 without MJX's tree sums and hinge quaternions as gathers, with or without XLA's deterministic
 GPU ops: times and a hash of the recording (physics.md §6).
 
-    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gathers}[_nodet] N
+    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gathers}[_cb][_nodet] N
 
 ``fixed`` runs ``mujoco.mjx._src.solver.solve`` with its ``while_loop`` replaced by a
 ``fori_loop`` of ``opt.iterations`` steps in which worlds that are done keep their state (what
@@ -11,6 +11,9 @@ count, whose condition need not be read back to the host every iteration. ``gath
 while loop) runs the trials with ``SimConfig.mjx_gathers`` (``foothold.mjx_gathers``: 13 of
 ``mjx.step``'s 65 scatters left; other round-off, so other bits). ``*_nodet`` leaves out
 ``--xla_gpu_deterministic_ops`` (which the sweeps set, ``collect.request_deterministic_xla``).
+``*_cb*`` adds ``while`` and ``conditional`` to the commands XLA records into CUDA graphs
+(``--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``): the same kernels, so the same bits,
+with the loops' conditions evaluated on the device instead of read back to the host.
 Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
 ``$OUT/rec_<variant>_<N>.npz`` for comparing variants.
 """
@@ -51,8 +54,10 @@ def solve_fixed(m, d):
 
 if variant.startswith("fixed"):
     S.solve = solve_fixed
-if not variant.endswith("nodet"):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_deterministic_ops=true").strip()
+flags = [] if variant.endswith("nodet") else ["--xla_gpu_deterministic_ops=true"]
+if "_cb" in variant:
+    flags.append("--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL")
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + flags).strip()
 import numpy as np
 from foothold import trials, sim, bench_stages
 config = trials.TrialConfig(backend="mjx").with_overrides(mjx_gathers=variant.startswith("gathers"))

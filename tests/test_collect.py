@@ -644,3 +644,27 @@ def test_shard_size_resolution(monkeypatch, tmp_path):
     assert collect.resolve_shard_trials(gpu, folder, resume=True).shard_trials == 4096
     assert collect.resolve_shard_trials(gpu, folder, resume=False).shard_trials == expected
     assert collect.resolve_shard_trials(dataclasses.replace(gpu, seed=3), folder, resume=True).shard_trials == expected
+
+
+def test_cli_set_overrides_the_presets_trials(tmp_path, monkeypatch, capsys):
+    """`collect primitives --set` reaches the sweep's TrialConfig (and so its config.json and
+    hash); a bad override is a one-line error naming it, before any folder is made."""
+    seen = {}
+
+    def record(config, out, **kwargs):
+        seen["config"] = config
+        return out
+
+    base = ["collect", "primitives", "--preset", "quick", "--out", str(tmp_path / "x"), "--backend", "c"]
+    assert cli.main([*base, "--set", "nonsense=1"]) == 2
+    err = capsys.readouterr().err
+    assert "nonsense" in err and len(err.strip().splitlines()) == 1, err
+    assert cli.main([*base, "--set", "mjx_gathers=2"]) == 2
+    assert "mjx_gathers" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    monkeypatch.setattr(collect, "collect_primitives", record)
+    assert cli.main([*base, "--set", "mjx_gathers=1,iterations=20"]) == 0
+    expected = collect.preset("quick").trial.with_overrides(mjx_gathers=True, iterations=20)
+    assert seen["config"].trial == expected and seen["config"].trial.sim.mjx_gathers is True
+    assert cli.main(base) == 0
+    assert seen["config"].trial == collect.preset("quick").trial

@@ -267,8 +267,9 @@ _CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_ENABLE_COMPILATION_CACHE", "JAX_
 
 
 def sweep(options: BenchOptions) -> list:
-    """``foothold collect primitives --preset P`` as a fresh process, twice: with an empty
-    compilation cache (what a first run costs), then with the cache it left (a repeated run)."""
+    """``foothold collect primitives --preset P [--set ...]`` (the bench's overrides) as a fresh
+    process, twice: with an empty compilation cache (what a first run costs), then with the cache
+    it left (a repeated run)."""
     from foothold import collect
 
     gpu = _on_gpu()
@@ -285,7 +286,8 @@ def sweep(options: BenchOptions) -> list:
                 env[devices.CACHE_ENV] = str(Path(tmp) / "jax-cache")  # empty at first, then warm
                 tic = time.perf_counter()
                 run = subprocess.run([sys.executable, "-m", "foothold", "collect", "primitives", "--preset", name,
-                                      "--backend", backend, "--out", str(folder), "--no-progress"],
+                                      "--backend", backend, "--out", str(folder), "--no-progress",
+                                      "--set", ",".join(f"{k}={v}" for k, v in options.overrides.items())],
                                      capture_output=True, text=True, env=env)
                 walls[label] = time.perf_counter() - tic
                 if run.returncode != 0:
@@ -296,7 +298,7 @@ def sweep(options: BenchOptions) -> list:
                 shard_s = [timing[k]["seconds"] for k in sorted(timing)]
                 out.append(Timing(f"sweep_{name}_{backend}" + ("" if label == "cold" else "_warm_cache"), kind,
                                   manifest["shard_trials"], None, walls[label], steps / walls[label], "env-steps/s",
-                                  manifest["config"], {}, manifest["mesh"]["n_devices"],
+                                  manifest["config"], options.overrides, manifest["mesh"]["n_devices"],
                                   {"shard_s": shard_s, "trials": manifest["n_trials"],
                                    "note": "process wall: start, imports, compile (or cache), planning, physics, "
                                            "shards, pictures"}))

@@ -219,6 +219,9 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     prim.add_argument("--shard-trials", type=_auto_or_int, default="auto",
                       help="trials per shard (one device batch): auto = from the devices' free memory "
                            "on a GPU, the preset's elsewhere; or a number (default auto)")
+    prim.add_argument("--set", default="", metavar="NAME=VALUE,...", dest="overrides",
+                      help="TrialConfig overrides of the preset's trials, e.g. mjx_gathers=1 (kept in the "
+                           "folder's config.json; --resume must be given the same)")
     _process_flags(prim)
     _leaf(prim, _cmd_collect_primitives)
     walks = sweeps.add_parser(
@@ -282,6 +285,14 @@ def _cmd_collect_primitives(args: argparse.Namespace) -> int:
     config = collect.preset(args.preset)
     if args.seed is not None:
         config = dataclasses.replace(config, seed=args.seed)
+    if args.overrides:  # checked here, so a bad one is a named one-line error before any work
+        from foothold import bench
+
+        try:
+            trial = config.trial.with_overrides(**bench.parse_overrides(args.overrides))
+        except argparse.ArgumentTypeError as err:
+            raise collect.SweepConfigError(f"--set: {err}") from None
+        config = dataclasses.replace(config, trial=trial)
     out = collect.collect_primitives(config, args.out, resume=args.resume, max_shards=args.max_shards,
                                      progress=not args.no_progress, renders=args.renders,
                                      shard_trials=args.shard_trials, processes=_process_group(args),
@@ -588,7 +599,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--out-dir", default=None, help="record folder (default: the checkout's benchmarks/results)")
     parser.add_argument("--batch", type=int, default=None, help="worlds per call of the trial stages")
     parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=_override_text, dest="overrides",
-                        help="TrialConfig overrides for the trial stages, e.g. iterations=5 (in the records)")
+                        help="TrialConfig overrides for the trial and sweep stages, e.g. iterations=5 (in the records)")
     parser.add_argument("--physics-only", action="store_true", help="trial stages: the physics alone")
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per measure (default: per stage)")
     parser.add_argument("--compile-cache", action="store_true",
