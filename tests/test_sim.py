@@ -244,3 +244,18 @@ def test_programs_queued_in_the_mjx_thread_can_be_dropped():
     gate.set()
     assert running.result(timeout=30) is True and queued.cancelled()
     assert sim._mjx_thread() is not worker and sim._mjx_thread().submit(lambda: 1).result(timeout=30) == 1
+
+
+@pytest.mark.parametrize("n_world", [1, sim.HFIELD_BLOCK + 1, 3 * sim.HFIELD_BLOCK - 5])
+def test_hfield_batch_blocks_give_the_plain_formulas_bits(n_world):
+    """Blocks of worlds computed in threads: the same float32 bits as the whole batch in one
+    float64 expression, ends of the vertical map included, for float32 and float64 heights."""
+    lo, hi = sim.Z_RANGE
+    rng = np.random.default_rng(n_world)
+    for dtype in (np.float32, np.float64):
+        heights = rng.uniform(lo, hi, size=(n_world, 9, 7)).astype(dtype)
+        heights.flat[:3] = [lo, hi, 0.0]
+        plain = np.clip((heights.astype(np.float64) - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
+        got = sim.hfield_batch(heights)
+        assert got.dtype == np.float32 and got.shape == (n_world, 63)
+        np.testing.assert_array_equal(got.view(np.uint32), plain.reshape(n_world, -1).view(np.uint32))
