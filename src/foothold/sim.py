@@ -203,25 +203,18 @@ def check_world_heights(heights: np.ndarray, z_range: tuple[float, float] = Z_RA
 def hfield_batch(heights: np.ndarray, z_range: tuple[float, float] = Z_RANGE) -> np.ndarray:
     """World heights ``(B, rows, cols)`` (m) -> normalised hfield data ``(B, rows * cols)``
     float32 on the fixed vertical map ``z_range`` (checked by :func:`check_world_heights`)."""
-    z = check_world_heights(heights, z_range)
-    out = np.empty((z.shape[0], z.shape[1] * z.shape[2]), np.float32)
+    from foothold import devices
 
-    def part(start: int) -> None:  # numpy releases the GIL: blocks of worlds in parallel, the same bits
-        block = z[start:start + HFIELD_BLOCK].astype(np.float64)
+    z = check_world_heights(heights, z_range)
+
+    def normalised(block: np.ndarray) -> np.ndarray:  # numpy releases the GIL: blocks in parallel, the same bits
+        block = block.astype(np.float64)
         block -= z_range[0]
         block /= z_range[1] - z_range[0]
         np.clip(block, 0.0, 1.0, out=block)
-        out[start:start + HFIELD_BLOCK] = block.reshape(block.shape[0], -1)
+        return block.astype(np.float32).reshape(block.shape[0], -1)
 
-    starts = range(0, z.shape[0], HFIELD_BLOCK)
-    if len(starts) == 1:
-        part(0)
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(min(len(starts), os.cpu_count() or 1)) as pool:
-            list(pool.map(part, starts))
-    return out
+    return devices.host_map(normalised, [z], chunk=HFIELD_BLOCK)
 
 
 HFIELD_BLOCK = 256  # worlds per block of hfield_batch (a GPU shard has thousands: its host prepares them)
