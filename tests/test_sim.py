@@ -75,6 +75,22 @@ def test_each_world_has_its_own_terrain(model):
     np.testing.assert_allclose(rec.feet[1, 0, :, 2] - rec.feet[0, 0, :, 2], 0.02, atol=2e-4)
 
 
+def test_slide_at_marks_has_the_bits_of_the_whole_array_formulas():
+    """sim._slide_at_marks (world by world, the norm's squares summed by hand) against the
+    plain formulas on whole arrays, cumsum of v dt and of |v| dt, at the marks: equal bytes, for
+    velocities with zeros (feet in the air), large and tiny values, and marks at both ends."""
+    rng = np.random.default_rng(3)
+    v32 = (rng.standard_normal((5, 300, 6, 3)) * 10.0 ** rng.integers(-6, 2, (5, 300, 6, 1))).astype(np.float32)
+    v32[rng.random((5, 300, 6)) < 0.4] = 0.0
+    marks, dt = np.array([0, 17, 150, 299]), 0.002
+    v = v32.astype(np.float64)
+    slide = np.cumsum(v * dt, axis=-3)[:, marks]
+    path = np.cumsum(np.linalg.norm(v, axis=-1) * dt, axis=-2)[:, marks]
+    got_slide, got_path = sim._slide_at_marks(v32, dt, marks)
+    assert got_slide.dtype == got_path.dtype == np.float64
+    assert got_slide.tobytes() == slide.tobytes() and got_path.tobytes() == path.tobytes()
+
+
 def test_mujoco_c_recordings_do_not_depend_on_the_calls_or_threads(model):
     """Worker threads take batches of worlds from a shared list and record each batch as soon
     as it is simulated: one call, calls of two or of one world, and one to three threads give

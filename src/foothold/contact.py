@@ -116,22 +116,49 @@ def _c_slip(found, normal, vel, angvel, held, steps):
     return slip_velocity(FootContacts(vel=vel, angvel=angvel, normal=normals, touching=touching)), held
 
 
+@functools.partial(jax.jit, static_argnames=("steps", "columns"))
+def _c_slip_span(span, held, steps, columns):
+    # the sensors' columns picked inside the call: in numpy, fancy indexing of float64 and the
+    # casts took as long as the slip itself (physics.md §6); a gather and a cast are exact
+    found, normal, vel, angvel = (span[..., np.array(c)] for c in columns)
+    return _c_slip(found > 0, -normal, vel, angvel, held, steps)
+
+
+def _slip_columns(layout: dict[str, np.ndarray]) -> tuple[int, int, tuple]:
+    """The span ``lo:hi`` of sensordata's columns that the slip reads, and the columns of
+    ``found``, ``normal``, ``vel`` and ``angvel`` within it (nested tuples: a static argument)."""
+    cols = [np.asarray(layout[k]) for k in ("found", "normal", "vel", "angvel")]
+    lo, hi = min(int(c.min()) for c in cols), max(int(c.max()) for c in cols) + 1
+    def nested(a):
+        return tuple(nested(x) for x in a) if a.ndim else int(a)
+
+    return lo, hi, tuple(nested(c - lo) for c in cols)
+
+
+def c_slip_velocity32(sensordata: np.ndarray, layout: dict[str, np.ndarray], dt: float,
+                      held: Held | None = None) -> tuple[np.ndarray, Held]:
+    """:func:`c_slip_velocity` as float32, as computed (cast it to float64 exactly where needed)."""
+    if sensordata.shape[0] == 1:  # XLA:CPU compiles a batch of one world to other round-off: run it as a pair
+        pair = None if held is None else jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), 2, axis=0), held)
+        out, pair = c_slip_velocity32(np.repeat(sensordata, 2, axis=0), layout, dt, pair)
+        return out[:1], jax.tree_util.tree_map(lambda x: x[:1], pair)
+    # numpy in, one jitted call: no eager jnp operations per call (a walk makes one call per tick);
+    # the columns it reads are cast to float32 in one pass (found is a count of contacts: exact)
+    lo, hi, columns = _slip_columns(layout)
+    span = np.asarray(sensordata[..., lo:hi], np.float32)
+    if held is None:
+        start = initial_hold(len(columns[0]))
+        held = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x), (span.shape[0],) + x.shape), start)
+    out, held = _c_slip_span(span, held, hold_steps(dt), columns)
+    return np.asarray(out), held
+
+
 def c_slip_velocity(sensordata: np.ndarray, layout: dict[str, np.ndarray], dt: float,
                     held: Held | None = None) -> tuple[np.ndarray, Held]:
     """(B, T, n, 3) sliding velocities from MuJoCo C sensor data ``(B, T, nsensordata)``, and
     the hold's carry after them: pass it back to continue the same worlds' series. A world's
     bits do not depend on the batch it comes in."""
-    if sensordata.shape[0] == 1:  # XLA:CPU compiles a batch of one world to other round-off: run it as a pair
-        pair = None if held is None else jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), 2, axis=0), held)
-        out, pair = c_slip_velocity(np.repeat(sensordata, 2, axis=0), layout, dt, pair)
-        return out[:1], jax.tree_util.tree_map(lambda x: x[:1], pair)
-    # numpy in, one jitted call: no eager jnp operations per call (a walk makes one call per tick)
-    as32 = lambda k: np.asarray(sensordata[..., layout[k]], np.float32)  # noqa: E731
-    found = sensordata[..., layout["found"]] > 0
-    if held is None:
-        start = initial_hold(found.shape[2])
-        held = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x), (found.shape[0],) + x.shape), start)
-    out, held = _c_slip(found, -as32("normal"), as32("vel"), as32("angvel"), held, hold_steps(dt))
+    out, held = c_slip_velocity32(sensordata, layout, dt, held)
     return np.asarray(out, np.float64), held
 
 

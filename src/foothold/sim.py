@@ -385,12 +385,12 @@ def _c_recording(state, sensordata, model, layout, marks) -> Recording:
     finite = np.all(np.isfinite(state), axis=(1, 2))
     trunk_z = qpos[:, :, 2]
     upright = _upright(qpos[:, :, 3:7])
-    slide, slide_path = _cumulative_slide(
-        contact.c_slip_velocity(sensordata, layout, model.opt.timestep)[0], model.opt.timestep)
+    slide, slide_path = _slide_at_marks(
+        contact.c_slip_velocity32(sensordata, layout, model.opt.timestep)[0], model.opt.timestep, marks)
     return Recording(
         feet=sensordata[:, marks][:, :, layout["pos"]],
-        slide=slide[:, marks],
-        slide_path=slide_path[:, marks],
+        slide=slide,
+        slide_path=slide_path,
         trunk_pos=qpos[:, marks, 0:3],
         trunk_quat=qpos[:, marks, 3:7],
         min_trunk_z=np.where(finite, trunk_z.min(axis=1), np.nan),
@@ -399,11 +399,28 @@ def _c_recording(state, sensordata, model, layout, marks) -> Recording:
     )
 
 
-def _cumulative_slide(slip_velocity: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sliding (..., T, 6, 3) and its path length (..., T, 6) from step 0 through each step, m,
-    from sliding velocities (..., T, 6, 3) m/s (rectangle rule: step k's velocity over its dt)."""
-    slide = np.cumsum(slip_velocity * dt, axis=-3)
-    path = np.cumsum(np.linalg.norm(slip_velocity, axis=-1) * dt, axis=-2)
+def _slide_at_marks(slip_velocity: np.ndarray, dt: float, marks) -> tuple[np.ndarray, np.ndarray]:
+    """Sliding (B, M, 6, 3) and its path length (B, M, 6) from step 0 through each of the steps
+    ``marks``, m, from float32 sliding velocities (B, T, 6, 3) m/s cast to float64 (rectangle
+    rule: step k's velocity over its dt): the bits of ``np.cumsum(v * dt)`` and of
+    ``np.cumsum(np.linalg.norm(v, axis=-1) * dt)`` over whole arrays, computed world by world in
+    buffers that stay in the cache (the whole arrays' temporaries cost as much as the
+    arithmetic, physics.md §6), the squares summed in ``np.linalg.norm``'s order."""
+    n, marks = slip_velocity.shape[0], np.asarray(marks)
+    v = np.empty(slip_velocity.shape[1:])  # (T, 6, 3)
+    sq, slide_w, path_w = np.empty_like(v), np.empty_like(v), np.empty(v.shape[:-1])
+    slide, path = np.empty((n, marks.size) + v.shape[1:]), np.empty((n, marks.size) + v.shape[1:-1])
+    for w in range(n):
+        v[...] = slip_velocity[w]  # float32 -> float64: exact
+        np.multiply(v, dt, out=slide_w)
+        np.cumsum(slide_w, axis=0, out=slide_w)
+        np.square(v, out=sq)
+        np.add(sq[..., 0], sq[..., 1], out=path_w)
+        path_w += sq[..., 2]
+        np.sqrt(path_w, out=path_w)
+        path_w *= dt
+        np.cumsum(path_w, axis=0, out=path_w)
+        slide[w], path[w] = slide_w[marks], path_w[marks]
     return slide, path
 
 
