@@ -1,7 +1,10 @@
 """Where the MuJoCo C sweep path's time goes beside the bare engine (physics.md §6,
 ``sweep_c_vs_rollout``): bare ``mujoco.rollout`` on the planned worlds, then ``run_trials``
 split into its checks and plan (``start_trials``), ``sim._simulate_c`` and the results, in turn
-for ``--pairs`` pairs, in one process; medians and the per-pair ratios.
+for ``--pairs`` pairs, in one process; medians and the per-pair ratios, of wall time and of the
+process's CPU time (all threads: the engine's work is the same in both, so the CPU time beside
+it is the sweep path's host work, which the wall time's noise here hides), and the worker
+threads' own CPU time in the host parts of ``_simulate_c`` (``c_worlds``, ``_c_recording``).
 
     PYTHONPATH=src python benchmarks/c_sweep_parts.py --batch 256 --pairs 7
 
@@ -49,27 +52,44 @@ def main(argv=None) -> int:
         inner["s"] = time.perf_counter() - tic
         return out
 
+    def thread_timed(fn, key):
+        def wrapped(*a, **k):
+            cpu = time.thread_time()
+            out = fn(*a, **k)
+            inner[key].append(time.thread_time() - cpu)  # list.append: atomic across the workers
+            return out
+        return wrapped
+
+    host_parts = {"c_worlds": sim.c_worlds, "_c_recording": sim._c_recording}
     sim._simulate_c = timed_simulate
+    for name, fn in host_parts.items():
+        setattr(sim, name, thread_timed(fn, name))
     rows = []
     try:
         for _ in range(args.pairs):
-            tic = time.perf_counter()
+            inner.update(c_worlds=[], _c_recording=[])
+            tic, cpu = time.perf_counter(), time.process_time()
             bare()
-            bare_s = time.perf_counter() - tic
-            tic = time.perf_counter()
+            bare_s, bare_cpu_s = time.perf_counter() - tic, time.process_time() - cpu
+            tic, cpu = time.perf_counter(), time.process_time()
             pending = trials.start_trials(batch, config)
             start_s = time.perf_counter() - tic
             tic = time.perf_counter()
             trials.finish_trials(pending)  # MuJoCo C runs here (PendingRecording.result)
             finish_s = time.perf_counter() - tic
             rows.append(dict(bare_s=bare_s, start_s=start_s, simulate_s=inner["s"],
-                             results_s=finish_s - inner["s"], run_trials_s=start_s + finish_s))
+                             results_s=finish_s - inner["s"], run_trials_s=start_s + finish_s,
+                             bare_cpu_s=bare_cpu_s, run_trials_cpu_s=time.process_time() - cpu,
+                             c_worlds_cpu_s=sum(inner["c_worlds"]), recording_cpu_s=sum(inner["_c_recording"])))
     finally:
         sim._simulate_c = simulate
+        for name, fn in host_parts.items():
+            setattr(sim, name, fn)
     median = {k: round(statistics.median(r[k] for r in rows), 4) for k in rows[0]}
     report = dict(device=device_name("c"), batch=args.batch, pairs=args.pairs, median_s=median,
                   simulate_vs_bare=round(statistics.median(r["bare_s"] / r["simulate_s"] for r in rows), 4),
                   run_trials_vs_bare=round(statistics.median(r["bare_s"] / r["run_trials_s"] for r in rows), 4),
+                  run_trials_vs_bare_cpu=round(statistics.median(r["bare_cpu_s"] / r["run_trials_cpu_s"] for r in rows), 4),
                   pairs_s=[{k: round(v, 4) for k, v in r.items()} for r in rows], metadata=run_metadata())
     write_acceptance(report, f"c_sweep_parts_b{args.batch}", args.out)
     return 0
