@@ -129,6 +129,7 @@ def _slip_columns(layout: dict[str, np.ndarray]) -> tuple[int, int, tuple]:
     ``found``, ``normal``, ``vel`` and ``angvel`` within it (nested tuples: a static argument)."""
     cols = [np.asarray(layout[k]) for k in ("found", "normal", "vel", "angvel")]
     lo, hi = min(int(c.min()) for c in cols), max(int(c.max()) for c in cols) + 1
+
     def nested(a):
         return tuple(nested(x) for x in a) if a.ndim else int(a)
 
