@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -95,10 +96,12 @@ def test_mujoco_c_recordings_do_not_depend_on_the_calls_or_threads(model):
     """Worker threads take batches of worlds from a shared list and record each batch as soon
     as it is simulated: one call, calls of two or of one world, and one to three threads give
     the same bytes in the worlds' order (contact.c_slip_velocity runs a single world as a
-    pair, since XLA:CPU compiles a batch of one to other round-off)."""
+    pair, since XLA:CPU compiles a batch of one to other round-off). Calls of one world reuse
+    their thread's MjModel copy and output buffers for each world's own terrain and start."""
     q = robot.stand_pose()
     heights = np.zeros((5, 73, 73), np.float32)
     heights[:, 30:45, 30:45] = np.linspace(0.0, 0.02, 5)[:, None, None]  # each world its own
+    heights += np.linspace(0.0, 0.004, 5)[:, None, None]  # under the feet too
     qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT + 0.01, 1, 0, 0, 0, q], (5, 1))
     qpos0[:, 2] += np.linspace(0.0, 0.02, 5)
     ctrl = np.tile(q, (5, 120, 1)) + np.linspace(0.0, 0.2, 120)[None, :, None] * (np.arange(18) % 3 == 1)
@@ -109,6 +112,33 @@ def test_mujoco_c_recordings_do_not_depend_on_the_calls_or_threads(model):
         for name, a, b in zip(whole._fields, whole, parts):
             assert np.array_equal(a, b, equal_nan=True), (chunk, threads, name)
     assert np.abs(whole.slide_path).max() > 0  # the feet moved: the slides were recorded
+
+
+def test_c_worlds_reused_copies_take_each_call_s_terrains(model):
+    """MjModel copies kept between calls and given other worlds' terrains simulate as fresh
+    copies do, byte for byte, and the list grows where a call has more worlds than it holds."""
+    from mujoco import rollout
+
+    q = robot.stand_pose()
+    heights = np.random.default_rng(3).uniform(0.0, 0.01, (4, 73, 73)).astype(np.float32)
+    hfield = sim.hfield_batch(heights)
+    qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT + 0.012, 1, 0, 0, 0, q], (4, 1))
+    qvel0 = np.zeros((4, model.nv))
+    reuse: list = []
+    sim.c_worlds(model, hfield, qpos0, qvel0, 0, 1, reuse)  # the first world's terrain
+    assert len(reuse) == 1
+    models, states = sim.c_worlds(model, hfield, qpos0, qvel0, 1, 4, reuse)
+    assert len(reuse) == 3 and all(a is b for a, b in zip(models, reuse))
+    fresh, fresh_states = sim.c_worlds(model, hfield, qpos0, qvel0, 1, 4)
+    for a, b in zip(models, fresh):
+        assert np.array_equal(a.hfield_data, b.hfield_data)
+    assert not np.array_equal(models[0].hfield_data, models[1].hfield_data)
+    ctrl = np.tile(q, (3, 60, 1))
+    warm = np.zeros((3, model.nv))
+    got = rollout.rollout(models, mujoco.MjData(model), states, ctrl, initial_warmstart=warm)
+    want = rollout.rollout(fresh, mujoco.MjData(model), fresh_states, ctrl, initial_warmstart=warm)
+    assert np.array_equal(states, fresh_states)
+    assert all(np.array_equal(a, b) for a, b in zip(got, want))
 
 
 def test_mujoco_c_calls_cover_the_batch_and_shrink_towards_its_end():

@@ -314,10 +314,17 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
         todo.put(i)
     parts: list = [None] * len(calls)
     failed = threading.Event()
+    n_step, n_state = ctrl.shape[1], mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS.value)
+    largest = max(stop - start for start, stop in calls)
     bar = tqdm(total=n_world, desc="MuJoCo C rollout", unit="world", disable=n_world <= chunk, leave=False)
 
     def worker():
         data = mujoco.MjData(model)
+        # the thread's output buffers, written by each of its calls in turn: fresh ones would be
+        # mapped and faulted in again every call (physics.md §6); the recording copies what it keeps
+        state_buf = np.empty((largest, n_step, n_state))
+        sensor_buf = np.empty((largest, n_step, model.nsensordata))
+        copies: list = []  # the thread's MjModel copies, given each call's terrains by c_worlds
         try:
             while not failed.is_set():
                 try:
@@ -325,11 +332,13 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
                 except queue.Empty:
                     return
                 start, stop = calls[i]
-                models, states = c_worlds(model, hfield, qpos0, qvel0, start, stop)
+                models, states = c_worlds(model, hfield, qpos0, qvel0, start, stop, copies)
                 # every world starts with a cold solver (as mj_resetData leaves it): the thread's
                 # MjData would otherwise carry the last world's warmstart into the next one
                 state, sensordata = rollout.rollout(models, data, states, ctrl[start:stop].astype(np.float64),
-                                                    initial_warmstart=np.zeros((stop - start, model.nv)))
+                                                    initial_warmstart=np.zeros((stop - start, model.nv)),
+                                                    state=state_buf[:stop - start],
+                                                    sensordata=sensor_buf[:stop - start])
                 parts[i] = _c_recording(state, sensordata, model, layout, marks_arr)
                 bar.update(stop - start)
         except BaseException:
@@ -361,14 +370,19 @@ def _c_calls(n_world: int, threads: int, chunk: int = C_CHUNK) -> list[tuple[int
     return calls
 
 
-def c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int) -> tuple[list, np.ndarray]:
+def c_worlds(model, hfield, qpos0, qvel0, start: int, stop: int,
+             reuse: list | None = None) -> tuple[list, np.ndarray]:
     """The MjModel copies (each with its world's terrain) and full-physics start states of
-    worlds ``start .. stop - 1``."""
+    worlds ``start .. stop - 1``. With ``reuse``, a list of copies of ``model`` that the caller
+    keeps between calls, its first copies get the worlds' terrains (the copies differ only in
+    ``hfield_data``, which nothing derives from) and the list grows where it is too short."""
     spec_full = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
     d = mujoco.MjData(model)
     models, states = [], []
+    if reuse is not None:
+        reuse.extend(_copy_model(model) for _ in range(stop - start - len(reuse)))
     for w in range(start, stop):
-        m = _copy_model(model)
+        m = _copy_model(model) if reuse is None else reuse[w - start]
         m.hfield_data[:] = hfield[w]
         models.append(m)
         mujoco.mj_resetData(m, d)
