@@ -320,10 +320,12 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
 
     def worker():
         data = mujoco.MjData(model)
-        # the thread's output buffers, written by each of its calls in turn: fresh ones would be
-        # mapped and faulted in again every call (physics.md §6); the recording copies what it keeps
+        # the thread's input and output buffers, written by each of its calls in turn: fresh ones
+        # would be mapped and faulted in again every call (physics.md §6); the recording copies
+        # what it keeps
         state_buf = np.empty((largest, n_step, n_state))
         sensor_buf = np.empty((largest, n_step, model.nsensordata))
+        ctrl_buf = np.empty((largest,) + ctrl.shape[1:])  # float64, as mujoco.rollout takes it
         copies: list = []  # the thread's MjModel copies, given each call's terrains by c_worlds
         try:
             while not failed.is_set():
@@ -335,7 +337,9 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
                 models, states = c_worlds(model, hfield, qpos0, qvel0, start, stop, copies)
                 # every world starts with a cold solver (as mj_resetData leaves it): the thread's
                 # MjData would otherwise carry the last world's warmstart into the next one
-                state, sensordata = rollout.rollout(models, data, states, ctrl[start:stop].astype(np.float64),
+                ctrl_w = ctrl_buf[:stop - start]
+                ctrl_w[...] = ctrl[start:stop]
+                state, sensordata = rollout.rollout(models, data, states, ctrl_w,
                                                     initial_warmstart=np.zeros((stop - start, model.nv)),
                                                     state=state_buf[:stop - start],
                                                     sensordata=sensor_buf[:stop - start])
