@@ -291,8 +291,9 @@ C_MIN_CALL = 4  # the fewest, but where the batch itself is smaller
 def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
                 threads: int | None = None) -> Recording:
     """One worker thread per core, each with its own MjData, takes the next batch of worlds
-    from a shared list, builds their MjModel copies, simulates them (``mujoco.rollout`` runs
-    without the GIL) and turns its recording into slides and marks, then takes the next. The
+    from a shared list, writes their terrains into the MjModel copies it keeps, simulates them
+    (``mujoco.rollout`` runs without the GIL, into output arrays the thread keeps too) and
+    turns its recording into slides and marks, then takes the next. The
     batches shrink towards the end (:func:`_c_calls`), so the cores finish together, and the
     host work of one core overlaps the engine on the others instead of taking a core from
     them (docs/design/physics.md §3). A world's bits depend neither on its batch nor on the
