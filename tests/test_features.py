@@ -19,15 +19,25 @@ from foothold.terrain import TerrainError, primitive
 CELL = 0.005  # m
 HEIGHT_TOL = 1e-6  # m: K1, K2 of cm-scale terrains in float32
 ANGLE_TOL = 1e-5  # rad: K3 in float32
+COS_TOL = 5e-7  # K3's cosine in float32: a few ulps of numbers near 1
 # f directions away from the half-way ties between two neighbour directions (22.5 deg + k 45 deg)
 F_SAMPLES = [(1.0, 0.3, 0.1), (-0.2, 1.0, -0.5), (0.3, -0.7, 0.0), (-1.0, -0.9, 0.2), (0, 0, 1),
              (0, 0, -2.0), (0.01, 0, 0), (0, -1, 0)]
 
 
+def _angles_close(got, want) -> None:
+    """K3 against a reference: ``ANGLE_TOL``, plus what ``COS_TOL`` of round-off in the cosine
+    becomes through arccos, whose slope 1 / sin(alpha) is steep near 0 and pi (at most
+    sqrt(2 COS_TOL) where sin(alpha) = 0)."""
+    want = np.asarray(want, np.float64)
+    spread = np.minimum(COS_TOL / np.maximum(np.sin(want), 1e-12), np.sqrt(2 * COS_TOL))
+    np.testing.assert_array_less(np.abs(np.asarray(got, np.float64) - want), ANGLE_TOL + spread)
+
+
 def _close(maps: FeatureMaps, ref: FeatureMaps) -> None:
     np.testing.assert_allclose(maps.k1, ref.k1, atol=HEIGHT_TOL)
     np.testing.assert_allclose(maps.k2, ref.k2, atol=HEIGHT_TOL)
-    np.testing.assert_allclose(maps.k3, ref.k3, atol=ANGLE_TOL)
+    _angles_close(maps.k3, ref.k3)
 
 
 @pytest.fixture
@@ -141,8 +151,9 @@ def test_offset_invariance_and_rotation_equivariance(seed, offset, f):
     # rotating the world 90 deg counter-clockwise about +z: z -> rot90(z, -1) (row = +y, col = +x),
     # f -> (-fy, fx, fz); every map rotates with it
     rotated = feature_maps(np.rot90(z, -1), CELL, np.array([-f[1], f[0], f[2]]))
-    for got, want in zip(rotated, base):
-        np.testing.assert_allclose(got, np.rot90(np.asarray(want), -1), atol=ANGLE_TOL)
+    for got, want in zip(rotated[:2], base[:2]):  # K1, K2 (m)
+        np.testing.assert_allclose(got, np.rot90(np.asarray(want), -1), atol=1e-5)
+    _angles_close(rotated.k3, np.rot90(np.asarray(base.k3), -1))
 
 
 def test_cell_features_equal_the_maps(rough):
