@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -26,6 +27,21 @@ def clean_tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("clean") / "sweep"
     collect.collect_primitives(TINY, out, progress=False, figures=False)
     return out
+
+
+def test_the_sweep_imports_its_plotting_module_while_it_runs(tmp_path, monkeypatch, fake_run_trials):
+    """matplotlib's import starts with the sweep (off its end) where the sweep draws its
+    pictures, and not where it draws none; the helper does import on its thread."""
+    sys.modules.pop("tabnanny", None)
+    collect._import_in_background("tabnanny").join(timeout=30)
+    assert "tabnanny" in sys.modules
+    started = []
+    monkeypatch.setattr(collect, "_import_in_background", started.append)
+    monkeypatch.setattr(collect, "write_figures", lambda out: [])
+    collect.collect_primitives(TINY, tmp_path / "a", progress=False, run_batch=fake_run_trials)
+    assert started == ["foothold.plots"]
+    collect.collect_primitives(TINY, tmp_path / "b", progress=False, figures=False, run_batch=fake_run_trials)
+    assert started == ["foothold.plots"]
 
 
 # --- presets and plan ---------------------------------------------------------------------

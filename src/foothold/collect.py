@@ -389,6 +389,8 @@ def collect_primitives(
 
     if todo and run_batch is None:  # MJX-JAX: the program builds while the host plans the first shard
         trials.prepare_trials(config.shard_trials, config.trial)
+    if todo and figures and group.process_id == 0:
+        _import_in_background("foothold.plots")  # matplotlib's import, off the end of the sweep
     start = _starter(run_batch)
     nonfinite_code = str(STATUS["nonfinite"])
     with tqdm(total=config.n_trials, initial=manifest["counts"]["trials"], unit="trial", desc="primitive sweep",
@@ -418,6 +420,20 @@ def collect_primitives(
 
         trial_renders.render_trial_feet(out, out / "renders")
     return out
+
+
+def _import_in_background(module: str):
+    """Imports ``module`` on a daemon thread while the sweep runs (an import that the sweep's end
+    would otherwise wait for: matplotlib's is a few tenths of a second, physics.md §6); the
+    sweep's own ``import`` of it later waits for this one under Python's module lock. Returns
+    the thread."""
+    import importlib
+    import threading
+
+    thread = threading.Thread(target=importlib.import_module, args=(module,), name=f"foothold-import-{module}",
+                              daemon=True)
+    thread.start()
+    return thread
 
 
 def write_figures(out: str | os.PathLike) -> list[Path]:
