@@ -546,6 +546,39 @@ def test_sigint_during_a_real_sweep_ends_in_one_line(tmp_path):
     assert (out / runs.LOCK_NAME).read_text() == ""  # released on the way out
 
 
+# A Ctrl-C whose handler runs inside a garbage-collector callback (as JAX's runs at every
+# collection): Python prints the KeyboardInterrupt as "Exception ignored" and drops it.
+_CTRL_C_IN_GC = """
+import gc, os, signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)
+manifest, sent = os.path.join(sys.argv[1], "manifest.json"), []
+def callback(phase, info):
+    if phase == "start" and not sent and os.path.exists(manifest):  # the sweep has begun
+        sent.append(1)
+        signal.raise_signal(signal.SIGINT)
+        for _ in range(1000):  # the handler runs here, inside the callback
+            pass
+gc.callbacks.append(callback)
+from foothold.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def test_a_ctrl_c_that_a_gc_callback_dropped_still_stops_the_sweep(tmp_path):
+    import subprocess
+
+    out = tmp_path / "quick"
+    args = [sys.executable, "-c", _CTRL_C_IN_GC, str(out), "collect", "primitives", "--preset", "quick",
+            "--out", str(out), "--backend", "c", "--no-progress"]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == cli.EXIT_INTERRUPT, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("foothold: interrupted (Ctrl-C)") and "--resume" in last
+    assert not dataset.read_manifest(out)["complete"]  # stopped where it was, not at the end
+    assert not (out / "labels.json").exists()
+
+
 # --- several processes, several devices (issue 18) ----------------------------------------
 
 _GROUP_MEMBER = _SLOW_TINY + """

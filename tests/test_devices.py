@@ -19,6 +19,12 @@ from foothold import devices
 # lane there (devices.device_batch), so walkers in some lanes end a few micrometres apart
 # (1.3e-5 m of trunk position after three steps, measured); the footholds chosen are the same
 WALK_DEVICE_TOLERANCE = 1e-4  # m
+# XLA:CPU runs a contraction over the threads of a device's Eigen pool, which N host devices
+# share, so one device of a 2-core CPU splits some of MJX's sums where each of two does not: on
+# an AVX2 CPU (AMD EPYC, 2 cores) 60 steps of four stance worlds ended up to 2.2e-7 apart (m, rad).
+# With Eigen on one thread the split is none on either side, and the bytes are the same.
+ROLLOUT_DEVICE_TOLERANCE = 1e-6
+ONE_EIGEN_THREAD = "--xla_cpu_multi_thread_eigen=false"
 
 
 def test_cache_folder_follows_the_environment(monkeypatch, tmp_path):
@@ -128,27 +134,37 @@ np.savez(sys.argv[1], **rec._asdict())
 """
 
 
-def _host_devices_env(n: int) -> dict:
+def _host_devices_env(n: int, *flags: str) -> dict:
     env = dict(os.environ)
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
-    env["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={n}"])
+    kept = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
+    env["XLA_FLAGS"] = " ".join([*kept, f"--xla_force_host_platform_device_count={n}", *flags])
     return env
+
+
+def _rollouts(tmp_path, *flags: str) -> tuple:
+    """The recordings of :data:`_ROLLOUT` on one and on two host devices, under XLA ``flags``."""
+    out = {}
+    for n in (1, 2):
+        out[n] = tmp_path / f"rollout_{n}{'_'.join(flags)}.npz"
+        run = subprocess.run([sys.executable, "-c", _ROLLOUT, str(out[n]), str(n)], capture_output=True,
+                             text=True, env=_host_devices_env(n, *flags), timeout=600)
+        assert run.returncode == 0, run.stderr[-3000:]
+    one, two = np.load(out[1]), np.load(out[2])
+    assert one.files == two.files and np.isfinite(one["feet"]).all()
+    return one, two
 
 
 def test_mjx_rollout_on_two_host_devices_matches_one_byte_for_byte(tmp_path):
     """The batch split over two devices (devices.batch_map: one device's program per device,
-    every world in its own lane) gives exactly the recording of one device, padding included."""
-    out = {}
-    for n in (1, 2):
-        out[n] = tmp_path / f"rollout_{n}.npz"
-        run = subprocess.run([sys.executable, "-c", _ROLLOUT, str(out[n]), str(n)], capture_output=True,
-                             text=True, env=_host_devices_env(n), timeout=600)
-        assert run.returncode == 0, run.stderr[-3000:]
-    one, two = np.load(out[1]), np.load(out[2])
-    assert one.files == two.files
+    every world in its own lane) gives exactly the recording of one device, padding included,
+    where XLA:CPU keeps each contraction on one thread (ONE_EIGEN_THREAD); with its default
+    threads, within ROLLOUT_DEVICE_TOLERANCE."""
+    one, two = _rollouts(tmp_path, ONE_EIGEN_THREAD)
     for name in one.files:
         assert one[name].tobytes() == two[name].tobytes(), name
-    assert np.isfinite(one["feet"]).all()
+    one, two = _rollouts(tmp_path)
+    for name in one.files:
+        np.testing.assert_allclose(one[name], two[name], atol=ROLLOUT_DEVICE_TOLERANCE, rtol=0, err_msg=name)
 
 
 # A 9-trial MJX-JAX sweep in shards of 4 (TINY of test_collect), two worlds per device, on however
@@ -173,12 +189,13 @@ print(json.dumps({"devices": len(jax.local_devices()), "compiles": compiles,
 
 @pytest.mark.slow
 def test_mjx_sweep_on_two_host_devices_gives_the_shards_of_one_and_compiles_once(tmp_path):
+    """Byte for byte where XLA:CPU keeps each contraction on one thread (ONE_EIGEN_THREAD)."""
     import json
 
     runs = {}
     for n in (1, 2):
         run = subprocess.run([sys.executable, "-c", _SWEEP, str(tmp_path / f"sweep_{n}")], capture_output=True,
-                             text=True, env=_host_devices_env(n), timeout=1200)
+                             text=True, env=_host_devices_env(n, ONE_EIGEN_THREAD), timeout=1200)
         assert run.returncode == 0, run.stderr[-3000:]
         runs[n] = json.loads(run.stdout.strip().splitlines()[-1])
     assert runs[1]["devices"] == 1 and runs[2]["devices"] == 2

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import signal
+import threading
+import time
+
 import mujoco
 import numpy as np
 import pytest
 
-from foothold import robot, sim
+from foothold import interrupts, robot, sim
 from foothold.terrain import TerrainError
 
 STAND_STEPS = 2500  # 5 s at 2 ms
@@ -162,6 +166,33 @@ def test_mujoco_c_worker_error_surfaces(model):
     with pytest.raises(ValueError):  # start poses of the wrong size, refused in a worker
         sim._simulate_c(model, sim.hfield_batch(np.zeros((8, 73, 73), np.float32)), qpos0[:, :-1],
                         np.zeros((8, model.nv)), ctrl, (19,), chunk=2, threads=2)
+
+
+def test_a_ctrl_c_stops_the_mujoco_c_workers_after_their_current_call(model, monkeypatch):
+    """The batch is not run to its end: each worker ends its call, and no other starts."""
+    q = robot.stand_pose()
+    n = 12
+    qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT + 0.01, 1, 0, 0, 0, q], (n, 1))
+    ctrl = np.tile(q, (n, 40, 1)).astype(np.float32)
+    recorded = []
+    record = sim._c_recording
+
+    def recording(*args):
+        recorded.append(1)
+        if len(recorded) == 1:
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+            time.sleep(0.5)  # the main thread takes the signal while this worker is still busy
+        return record(*args)
+
+    monkeypatch.setattr(sim, "_c_recording", recording)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # even in a background job
+    try:
+        with interrupts.handling(), pytest.raises(KeyboardInterrupt):
+            sim._simulate_c(model, sim.hfield_batch(np.zeros((n, 73, 73), np.float32)), qpos0,
+                            np.zeros((n, model.nv)), ctrl, (39,), chunk=1, threads=2)
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert len(recorded) <= 3 < n  # the call that signalled, the other thread's, at most one more
 
 
 def test_hfield_batch_fixed_vertical_map():

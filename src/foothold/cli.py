@@ -25,20 +25,17 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import signal
 import sys
-import threading
 from typing import Callable, Sequence
+
+from foothold import interrupts
+from foothold.interrupts import Terminated  # re-exported: cli.Terminated
 
 EXIT_INPUT = 2
 EXIT_MEMORY = 71  # sysexits EX_OSERR
 EXIT_OS = 74  # sysexits EX_IOERR
 EXIT_INTERRUPT = 130  # 128 + SIGINT
 EXIT_TERMINATED = 143  # 128 + SIGTERM
-
-
-class Terminated(BaseException):
-    """SIGTERM, raised in the main thread so that a run stops the way Ctrl-C stops it."""
 
 # Registered command groups, in the order they appear in --help.
 _GROUPS: list[Callable[[argparse._SubParsersAction], None]] = []
@@ -650,12 +647,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
-    previous = _on_sigterm()
+    with interrupts.handling():  # a Ctrl-C that a callback dropped is raised again (foothold.interrupts)
+        return _run(args, argv)
+
+
+def _run(args: argparse.Namespace, argv: list[str]) -> int:
+    """The command of ``args``; a stop or a named error becomes its line and exit code."""
     try:
         from foothold import devices
 
         devices.use_compilation_cache()  # FOOTHOLD_JAX_CACHE=off disables it (README)
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        interrupts.check()  # a stop that a callback dropped, where no loop checked after it
+        return code
     except KeyboardInterrupt:
         return _stopped(args, argv, "interrupted (Ctrl-C)", EXIT_INTERRUPT)
     except Terminated:
@@ -673,20 +677,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         what = f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else "")
         return _stopped(args, argv, f"error: {type(exc).__name__}: {what}", EXIT_OS)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-
-
-def _on_sigterm():
-    """Turns SIGTERM into :class:`Terminated` while a command runs; returns the old handler."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-
-    def handler(signum, frame):
-        raise Terminated()
-
-    return signal.signal(signal.SIGTERM, handler)
 
 
 def _stopped(args: argparse.Namespace, argv: list[str], what: str, code: int) -> int:

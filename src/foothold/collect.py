@@ -29,7 +29,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from foothold import bounds, dataset, devices, runs, sim, sweep_folder, terrain, trials
+from foothold import bounds, dataset, devices, interrupts, runs, sim, sweep_folder, terrain, trials
 from foothold.status import STATUS
 
 N_FEET = dataset.N_FEET
@@ -398,6 +398,7 @@ def collect_primitives(
         running = None
         try:
             for index in [*todo, None]:  # start shard k + 1, then finish shard k
+                interrupts.check()
                 started = None if index is None else _start_shard(index, plan, config, start)
                 if running is not None:
                     record, manifest = _finish_shard(out, running, plan, config, group)
@@ -413,6 +414,7 @@ def collect_primitives(
     if group.process_id != 0:
         return out
     manifest = dataset.read_manifest(out)
+    interrupts.check()
     if manifest["complete"] and figures:
         write_figures(out)
     if manifest["complete"] and renders:

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from foothold import basis, runs
+from foothold import basis, interrupts, runs
 from foothold.basis import EXP, DecisionSurface, FeatureBounds, Genes
 from foothold.bounds import check_float, check_int, check_ints, check_memory, field_error
 from foothold.cells import PfPoints, cell_means
@@ -401,6 +401,7 @@ def evolve(
         bar = tqdm(total=n_chunks * config.chunk, initial=start * config.chunk, disable=not progress,
                    desc=f"EA {config.strategy} m={n_active}", leave=False)
         for chunk in range(start, n_chunks):
+            interrupts.check()
             keys = jax.random.split(jax.random.fold_in(k_run, chunk), config.chunk)
             state, best_per_gen = strategy.step(state, keys, jdata, n_active)
             history = np.concatenate([history, np.asarray(best_per_gen)])

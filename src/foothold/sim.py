@@ -36,7 +36,7 @@ from typing import Callable, NamedTuple
 import mujoco
 import numpy as np
 
-from foothold import contact, robot
+from foothold import contact, interrupts, robot
 from foothold.terrain import Terrain, TerrainError, to_hfield
 
 MJCF_PATH = Path(__file__).resolve().parents[2] / "mjcf" / "ragno.xml"
@@ -352,8 +352,11 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
 
     try:
         with ThreadPoolExecutor(threads, thread_name_prefix="foothold-c") as pool:
-            for future in [pool.submit(worker) for _ in range(threads)]:
-                future.result()
+            try:  # a Ctrl-C or an error: the workers stop after their current call
+                interrupts.wait([pool.submit(worker) for _ in range(threads)])
+            except BaseException:
+                failed.set()
+                raise
     finally:
         bar.close()
     return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
@@ -558,7 +561,8 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
             parts.append(Recording(*(np.asarray(f)[:min(chunk, n_world - start)] for f in out)))
         return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
 
-    return PendingRecording(_mjx_thread().submit(run).result)
+    future = _mjx_thread().submit(run)
+    return PendingRecording(lambda: interrupts.result(future))
 
 
 # XLA's working set of one MJX-JAX world inside the rollout, in units of that world's mjx.Data:

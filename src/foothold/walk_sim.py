@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from foothold import contact, devices, gait, robot, sim, walk
+from foothold import contact, devices, gait, interrupts, robot, sim, walk
 from foothold.status import STATUS
 
 
@@ -258,6 +258,7 @@ def _run_c(prepared, batch, config, scorers, progress) -> Walks:
     with rollout.Rollout(nthread=nthread) as pool, devices.on_host():
         qpos = advance(pool, state.ctrl, config.settle_ticks * cs) if config.settle_ticks else qpos0
         for k in tqdm(range(n_steps), desc="walk (MuJoCo C)", unit="step", disable=not progress, leave=False):
+            interrupts.check()
             qpos_j = jnp.asarray(np.nan_to_num(qpos), jnp.float32)
             state, rec = plan(state, qpos_j, commands[:, k], commands_next[:, k], centres,
                               walk.Policy(jnp.asarray(batch.choices, jnp.int32)))

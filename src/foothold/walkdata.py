@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from foothold import dataset, experiments, robot, runs, sim, walk, walk_sim
+from foothold import dataset, experiments, interrupts, robot, runs, sim, walk, walk_sim
 from foothold.status import STATUS
 
 
@@ -138,6 +138,7 @@ def collect_walk(config: WalkDataConfig, out: str | os.PathLike, *, resume: bool
         for index in range(config.n_shards):
             if index in done:
                 continue
+            interrupts.check()
             run_index, valid = _shard_runs(config, index)
             n = run_index.size
             batch = walk_sim.Batch(terrains=(prepared,) * n, choices=np.ones(n, int), starts=starts[run_index],
