@@ -14,10 +14,12 @@ import pytest
 
 from foothold import devices
 
-# Walks on two XLA:CPU host devices against one (slow test): XLA:CPU compiles the two-device
-# program with other loop splits than the one-device one, and a walker's last bits depend on its
-# lane there (devices.device_batch), so walkers in some lanes end a few micrometres apart
-# (1.3e-5 m of trunk position after three steps, measured); the footholds chosen are the same
+# Walks on two XLA:CPU host devices against one (slow test, run with ONE_EIGEN_THREAD below):
+# XLA:CPU compiles the two-device program with other loop splits than the one-device one, and a
+# walker's last bits depend on its lane there (devices.device_batch), so walkers end apart after
+# three steps: 2.0e-7 m of trunk position with one Eigen thread, 3.6e-5 m with the default
+# threads, where the K3 of the chosen cells also differ by up to 1.2e-5 rad (AVX2 CPU, 2 cores;
+# 1.3e-5 m on an earlier machine); the footholds chosen are the same
 WALK_DEVICE_TOLERANCE = 1e-4  # m
 # XLA:CPU runs a contraction over the threads of a device's Eigen pool, which N host devices
 # share, so one device of a 2-core CPU splits some of MJX's sums where each of two does not: on
@@ -238,7 +240,7 @@ def test_mjx_walks_on_two_host_devices_agree_with_one(tmp_path):
     for n in (1, 2):
         out[n] = tmp_path / f"walk_{n}.npz"
         run = subprocess.run([sys.executable, "-c", _WALK, str(out[n])], capture_output=True, text=True,
-                             env=_host_devices_env(n), timeout=1200)
+                             env=_host_devices_env(n, ONE_EIGEN_THREAD), timeout=1200)
         assert run.returncode == 0, run.stderr[-3000:]
     one, two = np.load(out[1]), np.load(out[2])
     for name in ("cell", "found", "features", "finite"):

@@ -23,7 +23,12 @@ FLAT_SLIPPAGE_MEDIAN_MAX = 0.01  # the label issue's flat-ground floor (sliding 
 FLAT_SLIPPAGE_MAX = 0.02
 PATH_AGREEMENT = 0.01  # m, MJX against MuJoCo C after 20 flat steps
 RANK_AGREEMENT = 0.9  # Spearman of per-stance sliding, MJX against C, rough walk, same footholds
-SAME_FOOTHOLD_STEPS = 10  # the engines choose the same cells for at least this many rough steps
+SAME_FOOTHOLD_STEPS = 10  # the engines choose the same cells for this many rough steps (median walker)
+# the rough walk's starts: the step where MJX and C first choose another cell is chaotic, so one
+# walker is no measure of it (from the first start alone: step 13 of 20 on one 2-core machine, 6
+# on another); these six parted at steps 13, 10, 12, 7, 12 and 11 (AMD EPYC, 2 cores)
+ROUGH_STARTS = ((-0.2, 0.0, 0.0), (-0.2, 0.01, 0.0), (-0.2, -0.01, 0.0), (-0.21, 0.0, 0.0), (-0.19, 0.0, 0.0),
+                (-0.2, 0.005, 0.0))
 MEDIAN_RATIO = 1.5  # median per-stance sliding of the whole rough walk, MJX / C
 
 
@@ -144,17 +149,18 @@ def test_mjx_and_mujoco_c_walk_alike(flat_walk_c):
     assert gap < PATH_AGREEMENT
     rough = experiments.test_terrain(experiments.ExperimentConfig(terrain_size=(1.6, 1.6)))
     rough_config = walk.WalkConfig(steps=20, path="straight", backend="c")
-    start = [[-0.2, 0.0, 0.0]]
-    rc = walk_sim.stances(_walk(rough, rough_config, starts=start), rough_config)
-    rm = walk_sim.stances(_walk(rough, dataclasses.replace(rough_config, backend="mjx"), starts=start), rough_config)
-    assert np.array_equal(rc.step, rm.step) and np.array_equal(rc.leg, rm.leg)
+    n = len(ROUGH_STARTS)
+    rc = walk_sim.stances(_walk(rough, rough_config, (0,) * n, ROUGH_STARTS), rough_config)
+    rm = walk_sim.stances(_walk(rough, dataclasses.replace(rough_config, backend="mjx"), (0,) * n, ROUGH_STARTS),
+                          rough_config)
+    assert all(np.array_equal(a, b) for a, b in ((rc.walker, rm.walker), (rc.step, rm.step), (rc.leg, rm.leg)))
     # each swing is placed from the measured pose, so the two engines' round-off grows over a
-    # rough walk until a foothold lands one cell over (step 13 of 20 here) and the walks part;
-    # until then they must agree stance by stance, and afterwards in distribution
+    # rough walk until a foothold lands one cell over and a walker's two walks part; until then
+    # they must agree stance by stance, and afterwards in distribution
     apart = np.any(rc.cell != rm.cell, axis=1)
-    first = int(rc.step[apart].min()) if apart.any() else rough_config.steps
-    assert first >= SAME_FOOTHOLD_STEPS
-    before = rc.step < first
+    first = np.array([rc.step[apart & (rc.walker == i)].min(initial=rough_config.steps) for i in range(n)])
+    assert np.median(first) >= SAME_FOOTHOLD_STEPS, first
+    before = rc.step < first[rc.walker]
     assert spearmanr(rc.sliding[before], rm.sliding[before]).statistic >= RANK_AGREEMENT
     ratio = np.median(rm.sliding) / np.median(rc.sliding)
     assert 1 / MEDIAN_RATIO <= ratio <= MEDIAN_RATIO
