@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from foothold import bench, bench_stages, cli, devices
+from foothold import bench, bench_stages, cli, devices, runs
 
 META = {"git_revision": "abc1234", "versions": {"jax": "x"}, "started": "2026-12-16T00:00:00+00:00"}
 
@@ -103,6 +103,7 @@ def test_bench_command_writes_records_of_a_stage(tmp_path, capsys):
     assert jit["throughput"] == pytest.approx(1 / jit["run_s"], rel=1e-5)  # run_s is kept to 6 digits
     assert records[3]["throughput"] == pytest.approx(records[1]["throughput"] / records[0]["throughput"])
     assert jit["extra"]["max_abs_error_vs_numpy"]["k1_m"] < 1e-5
+    assert jit["extra"]["host_cpu"] == runs.cpu_model() and runs.cpu_model()  # hosts of one kind differ
 
 
 def test_bench_command_refuses_bad_flags_before_any_work(tmp_path, capsys):

@@ -6,7 +6,7 @@ A record: ``name``, ``device`` (``devices.device_kind``: ``cpu-x86_64-2cores``, 
 accelerator's kind), ``n_devices``, ``batch``, ``compile_s``, ``run_s``, ``throughput`` and its
 ``unit``, ``config_hash`` (of what was timed), ``overrides`` (of the trial config, against its
 defaults of the day), ``git_revision``, ``versions``, ``timestamp``; ``extra`` holds what a stage
-adds. Peers timed side by side in one call give a record of their ratio (``unit: "ratio"``,
+adds, the compilation cache and the host's CPU model (``host_cpu``). Peers timed side by side in one call give a record of their ratio (``unit: "ratio"``,
 ``peers``: numerator and denominator). Records folded from older result files carry ``source``
 (file, device, date, revision). Files are appended to (read, extend, atomic write).
 
@@ -126,7 +126,9 @@ def records_of(rows: Sequence, *, meta: dict[str, Any] | None = None, cache: str
                   "compile_s": _round(row.compile_s), "run_s": _round(row.run_s),
                   "throughput": float(row.throughput), "unit": row.unit,
                   "config_hash": runs.config_hash(row.config), "overrides": dict(row.overrides or {}), **common}
-        record["extra"] = {**(row.extra or {}), "compilation_cache": cache}
+        # two hosts of one device kind (cpu-x86_64-2cores) may have other CPUs
+        record["extra"] = {**(row.extra or {}), "compilation_cache": cache,
+                           "host_cpu": (meta.get("device") or {}).get("cpu_model")}
         out[row.name] = record
     return list(out.values())
 

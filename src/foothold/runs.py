@@ -183,12 +183,25 @@ def git_revision() -> str | None:
         return None
 
 
+def cpu_model() -> str:
+    """The host CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def device_description() -> dict[str, Any]:
     """What JAX computes on, plus the host CPU; never initialises a backend that is not there."""
     info: dict[str, Any] = {
         "host": platform.node(),
         "machine": platform.machine(),
         "cpu_count": os.cpu_count(),
+        "cpu_model": cpu_model(),
         "python": platform.python_version(),
     }
     try:
