@@ -22,6 +22,16 @@ from foothold import devices  # noqa: E402
 devices.use_compilation_cache(min_compile_s=1.0)
 
 
+@pytest.fixture
+def python_sigint():
+    """Python's own Ctrl-C handler, even where the tests run with SIGINT ignored (a background job)."""
+    import signal
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 @pytest.fixture(scope="session")
 def bench_common():
     """benchmarks/_common.py, loaded from its file (the benchmark scripts are not a package and

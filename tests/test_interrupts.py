@@ -15,14 +15,6 @@ from foothold import interrupts
 STOPS = [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, interrupts.Terminated)]
 
 
-@pytest.fixture
-def python_sigint():
-    """Python's own Ctrl-C handler, even where the tests run with SIGINT ignored (a background job)."""
-    before = signal.signal(signal.SIGINT, signal.default_int_handler)
-    yield
-    signal.signal(signal.SIGINT, before)
-
-
 def _signal_inside_a_gc_callback(signum, monkeypatch) -> list:
     """Sends ``signum`` from a garbage-collector callback, which then runs on (as JAX's does) so
     that the handler runs inside it; returns the exceptions that Python dropped there."""
@@ -44,7 +36,8 @@ def _signal_inside_a_gc_callback(signum, monkeypatch) -> list:
 
 
 @pytest.mark.parametrize("signum, stop", STOPS)
-def test_a_stop_dropped_inside_a_gc_callback_is_raised_at_the_next_check(python_sigint, monkeypatch, signum, stop):
+def test_a_stop_dropped_inside_a_gc_callback_is_raised_at_the_next_check(python_sigint, monkeypatch, signum,
+                                                                          stop):
     before = signal.getsignal(signum)
     with interrupts.handling():
         dropped = _signal_inside_a_gc_callback(signum, monkeypatch)

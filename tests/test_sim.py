@@ -168,7 +168,7 @@ def test_mujoco_c_worker_error_surfaces(model):
                         np.zeros((8, model.nv)), ctrl, (19,), chunk=2, threads=2)
 
 
-def test_a_ctrl_c_stops_the_mujoco_c_workers_after_their_current_call(model, monkeypatch):
+def test_a_ctrl_c_stops_the_mujoco_c_workers_after_their_current_call(model, monkeypatch, python_sigint):
     """The batch is not run to its end: each worker ends its call, and no other starts."""
     q = robot.stand_pose()
     n = 12
@@ -185,13 +185,9 @@ def test_a_ctrl_c_stops_the_mujoco_c_workers_after_their_current_call(model, mon
         return record(*args)
 
     monkeypatch.setattr(sim, "_c_recording", recording)
-    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # even in a background job
-    try:
-        with interrupts.handling(), pytest.raises(KeyboardInterrupt):
-            sim._simulate_c(model, sim.hfield_batch(np.zeros((n, 73, 73), np.float32)), qpos0,
-                            np.zeros((n, model.nv)), ctrl, (39,), chunk=1, threads=2)
-    finally:
-        signal.signal(signal.SIGINT, before)
+    with interrupts.handling(), pytest.raises(KeyboardInterrupt):
+        sim._simulate_c(model, sim.hfield_batch(np.zeros((n, 73, 73), np.float32)), qpos0,
+                        np.zeros((n, model.nv)), ctrl, (39,), chunk=1, threads=2)
     assert len(recorded) <= 3 < n  # the call that signalled, the other thread's, at most one more
 
 

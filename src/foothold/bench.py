@@ -6,9 +6,10 @@ A record: ``name``, ``device`` (``devices.device_kind``: ``cpu-x86_64-2cores``, 
 accelerator's kind), ``n_devices``, ``batch``, ``compile_s``, ``run_s``, ``throughput`` and its
 ``unit``, ``config_hash`` (of what was timed), ``overrides`` (of the trial config, against its
 defaults of the day), ``git_revision``, ``versions``, ``timestamp``; ``extra`` holds what a stage
-adds, the compilation cache and the host's CPU model (``host_cpu``). Peers timed side by side in one call give a record of their ratio (``unit: "ratio"``,
-``peers``: numerator and denominator). Records folded from older result files carry ``source``
-(file, device, date, revision). Files are appended to (read, extend, atomic write).
+adds, the compilation cache and the host's CPU model (``host_cpu``). Peers timed side by side in
+one call give a record of their ratio (``unit: "ratio"``, ``peers``: numerator and denominator).
+Records folded from older result files carry ``source`` (file, device, date, revision). Files are
+appended to (read, extend, atomic write).
 
 The tables show the latest record per (name, device, batch); the README's only records made
 with today's defaults (no overrides), physics.md's every setting (the overrides are a column).

@@ -140,9 +140,9 @@ def batch_map(fn, mesh):
     the bytes of one device where XLA keeps each contraction on one thread
     (``--xla_cpu_multi_thread_eigen=false``); with its default threads, the host devices share
     one Eigen pool and one device of a 2-core CPU splits some sums that two do not, so 60 steps
-    ended up to 2.2e-7 apart on an AVX2 CPU (tests/test_devices.py); walks still differ in some lanes by about
-    1e-5 m after three steps there (XLA:CPU compiles the two-device program with other loop
-    splits), which tests/test_devices.py states as a tolerance."""
+    ended up to 2.2e-7 apart on an AVX2 CPU (tests/test_devices.py); walks still differ in some
+    lanes by about 1e-5 m after three steps there (XLA:CPU compiles the two-device program with
+    other loop splits), which tests/test_devices.py states as a tolerance."""
     import jax
     from jax.sharding import PartitionSpec
 
