@@ -33,6 +33,18 @@ def test_records_carry_every_field_and_ratios_are_records_of_their_own():
     assert bench.records_of(_rows(), meta=META)[0]["config_hash"] == records[0]["config_hash"]
 
 
+def test_peers_timed_in_turn_give_the_ratio_of_each_pair_too():
+    T = bench_stages.Timing  # 800 steps in 2 s (median of 1, 2, 4 s) against 400 in 1 s
+    rows = [T("a", "cpu-x86_64-2cores", 8, None, 2.0, 400.0, "env-steps/s", extra={"times_s": [1.0, 2.0, 4.0]}),
+            T("b", "cpu-x86_64-2cores", 8, None, 1.0, 400.0, "env-steps/s", extra={"times_s": [2.0, 1.0, 1.0]}),
+            T("c", "cpu-x86_64-2cores", 8, None, 1.0, 400.0, "env-steps/s", extra={"times_s": [1.0, 1.0]}),
+            bench_stages.Ratio("a_vs_b", "a", "b"), bench_stages.Ratio("a_vs_c", "a", "c")]
+    records = {r["name"]: r for r in bench.records_of(rows, meta=META)}
+    assert records["a_vs_b"]["throughput"] == pytest.approx(1.0)  # the quotient of the medians
+    assert records["a_vs_b"]["extra"] == {"pair_ratios": [4.0, 1.0, 0.5], "median_of_pair_ratios": 1.0}
+    assert "extra" not in records["a_vs_c"]  # not as many times of each: not timed in turn
+
+
 def test_record_files_are_appended_per_device(tmp_path):
     first = bench.records_of(_rows(), meta=META)
     other = dict(first[0], device="NVIDIA-H100-80GB-HBM3")

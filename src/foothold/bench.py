@@ -25,6 +25,7 @@ import datetime as _dt
 import json
 import os
 import re
+import statistics
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -122,6 +123,9 @@ def records_of(rows: Sequence, *, meta: dict[str, Any] | None = None, cache: str
                              "throughput": num["throughput"] / den["throughput"], "unit": "ratio",
                              "config_hash": runs.config_hash([num["config_hash"], den["config_hash"]]),
                              "overrides": num["overrides"], "peers": [row.numerator, row.denominator], **common}
+            paired = _paired_ratios(num, den)
+            if paired:  # timed in turn: each pair's ratio, robust to the machine's drift between pairs
+                out[row.name]["extra"] = {"pair_ratios": paired, "median_of_pair_ratios": statistics.median(paired)}
             continue
         record = {"name": row.name, "device": row.device, "n_devices": int(row.n_devices), "batch": row.batch,
                   "compile_s": _round(row.compile_s), "run_s": _round(row.run_s),
@@ -132,6 +136,17 @@ def records_of(rows: Sequence, *, meta: dict[str, Any] | None = None, cache: str
                            "host_cpu": (meta.get("device") or {}).get("cpu_model")}
         out[row.name] = record
     return list(out.values())
+
+
+def _paired_ratios(num: dict, den: dict) -> list[float]:
+    """Throughput ratios pair by pair of two peers timed in turn (``extra.times_s`` of each, as
+    many of both), or none where they were not. Each side's work is its throughput times its
+    run time, so peers of different work compare as their throughputs do."""
+    num_times, den_times = num["extra"].get("times_s"), den["extra"].get("times_s")
+    if not num_times or not den_times or len(num_times) != len(den_times):
+        return []
+    num_work, den_work = num["throughput"] * num["run_s"], den["throughput"] * den["run_s"]
+    return [float(f"{(num_work / n) / (den_work / d):.6g}") for n, d in zip(num_times, den_times)]
 
 
 def _round(value: float | None) -> float | None:

@@ -26,7 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, NamedTuple
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -89,6 +89,10 @@ def timed(fn: Callable[[], Any], repeats: int) -> tuple[float, float, Any]:
         out = jax.block_until_ready(fn())
         times.append(time.perf_counter() - tic)
     return first, statistics.median(times), out
+
+
+def _rounded(times: Sequence[float]) -> list[float]:
+    return [round(t, 4) for t in times]
 
 
 def _compile(first: float, run: float) -> float:
@@ -194,9 +198,10 @@ def trials_c(options: BenchOptions) -> list:
     threads = {"threads": os.cpu_count(), "chunk": sim.C_CHUNK}
     return [
         Timing("trials_c_rollout", _host(), n, build_s, bare_s, steps / bare_s, "env-steps/s", config,
-               options.overrides, extra=threads),
+               options.overrides, extra={**threads, "times_s": _rounded(bare_times)}),
         Timing("trials_c_run_trials", _host(), n, _compile(first, sweep_s), sweep_s, steps / sweep_s, "env-steps/s",
-               config, options.overrides, extra={**threads, "status_counts": _status_counts(result)}),
+               config, options.overrides,
+               extra={**threads, "times_s": _rounded(sweep_times), "status_counts": _status_counts(result)}),
         Ratio("sweep_c_vs_rollout", "trials_c_run_trials", "trials_c_rollout"),
     ]
 
