@@ -143,7 +143,7 @@ def _paired_ratios(num: dict, den: dict) -> list[float]:
     many of both), or none where they were not. Each side's work is its throughput times its
     run time, so peers of different work compare as their throughputs do."""
     num_times, den_times = num["extra"].get("times_s"), den["extra"].get("times_s")
-    if not num_times or not den_times or len(num_times) != len(den_times):
+    if not num_times or not den_times or len(num_times) != len(den_times) or not (num["run_s"] and den["run_s"]):
         return []
     num_work, den_work = num["throughput"] * num["run_s"], den["throughput"] * den["run_s"]
     return [float(f"{(num_work / n) / (den_work / d):.6g}") for n, d in zip(num_times, den_times)]
