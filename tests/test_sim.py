@@ -158,6 +158,24 @@ def test_mujoco_c_calls_cover_the_batch_and_shrink_towards_its_end():
             assert max(sizes[-3:]) < 2 * sim.C_MIN_CALL
 
 
+def test_engine_progress_bars_follow_progress_bars_switch(model, capsys):
+    """``--no-progress`` reaches the engines' own bars: a C batch of more than one call draws
+    its "MuJoCo C rollout" bar, and none inside ``sim.progress_bars(False)``."""
+    n = sim.C_CHUNK + 16
+    q = robot.stand_pose()
+    qpos0 = np.tile(np.r_[0.0, 0.0, robot.STAND_HEIGHT, 1, 0, 0, 0, q], (n, 1))
+    ctrl = np.tile(q, (n, 10, 1)).astype(np.float32)
+    hfield = sim.hfield_batch(np.zeros((n, 73, 73), np.float32))
+    args = (model, hfield, qpos0, np.zeros((n, model.nv)), ctrl, (9,), PHYSICS)
+    loud = sim.simulate(*args, backend="c")
+    assert "MuJoCo C rollout" in capsys.readouterr().err
+    with sim.progress_bars(False):
+        quiet = sim.simulate(*args, backend="c")
+    assert "MuJoCo C rollout" not in capsys.readouterr().err
+    assert np.array_equal(loud.feet, quiet.feet)
+    assert "MuJoCo C rollout" in (sim.simulate(*args, backend="c"), capsys.readouterr().err)[1]  # restored
+
+
 def test_mujoco_c_worker_error_surfaces(model):
     """An engine error in one worker thread reaches the caller (and stops the other workers)."""
     q = robot.stand_pose()

@@ -394,7 +394,7 @@ def collect_primitives(
     start = _starter(run_batch)
     nonfinite_code = str(STATUS["nonfinite"])
     with tqdm(total=config.n_trials, initial=manifest["counts"]["trials"], unit="trial", desc="primitive sweep",
-              disable=not progress, dynamic_ncols=True) as bar:
+              disable=not progress, dynamic_ncols=True) as bar, sim.progress_bars(progress):
         running = None
         try:
             for index in [*todo, None]:  # start shard k + 1, then finish shard k

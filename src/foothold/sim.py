@@ -27,6 +27,7 @@ convention) and the trunk pose after it, identically in both engines.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import functools
 import os
@@ -235,6 +236,20 @@ def simulate(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0
     return simulate_async(model, hfield, qpos0, qvel0, ctrl, marks, config, backend).result()
 
 
+_BARS = contextvars.ContextVar("foothold_sim_bars", default=True)
+
+
+@contextlib.contextmanager
+def progress_bars(enabled: bool):
+    """The engines' own progress bars ("MuJoCo C rollout", "MJX rollout") on or off for the
+    :func:`simulate_async` calls made inside, in this thread or context (``--no-progress``)."""
+    token = _BARS.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _BARS.reset(token)
+
+
 def simulate_async(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray, qvel0: np.ndarray,
                    ctrl: np.ndarray, marks: tuple[int, ...], config: SimConfig,
                    backend: str = "auto") -> "PendingRecording":
@@ -248,10 +263,12 @@ def simulate_async(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray,
     marks = _checked_marks(marks, n_steps)
     if hfield.shape != (n_world, model.nhfielddata):
         raise ValueError(f"hfield data must be ({n_world}, {model.nhfielddata}), got {hfield.shape}")
+    bars = _BARS.get()  # read here: the work may run in another thread
     if backend == "c":  # run when its result is asked for: the caller's host work comes first
-        return PendingRecording(lambda: _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks))
+        return PendingRecording(lambda: _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, bars=bars))
     return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl=_mjx_impl(backend),
-                         contacts=config.mjx_contacts, collider=config.mjx_collider, gathers=config.mjx_gathers)
+                         contacts=config.mjx_contacts, collider=config.mjx_collider, gathers=config.mjx_gathers,
+                         bars=bars)
 
 
 def _checked_marks(marks, n_steps: int) -> tuple[int, ...]:
@@ -289,7 +306,7 @@ C_MIN_CALL = 4  # the fewest, but where the batch itself is smaller
 
 
 def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
-                threads: int | None = None) -> Recording:
+                threads: int | None = None, bars: bool = True) -> Recording:
     """One worker thread per core, each with its own MjData, takes the next batch of worlds
     from a shared list, writes their terrains into the MjModel copies it keeps, simulates them
     (``mujoco.rollout`` runs without the GIL, into output arrays the thread keeps too) and
@@ -317,7 +334,8 @@ def _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, chunk: int = C_CHUNK,
     failed = threading.Event()
     n_step, n_state = ctrl.shape[1], mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS.value)
     largest = max(stop - start for start, stop in calls)
-    bar = tqdm(total=n_world, desc="MuJoCo C rollout", unit="world", disable=n_world <= chunk, leave=False)
+    bar = tqdm(total=n_world, desc="MuJoCo C rollout", unit="world", disable=not bars or n_world <= chunk,
+               leave=False)
 
     def worker():
         data = mujoco.MjData(model)
@@ -446,12 +464,12 @@ def _slide_at_marks(slip_velocity: np.ndarray, dt: float, marks) -> tuple[np.nda
     return slide, path
 
 
-def _chunks(n_world: int, chunk: int, desc: str):
-    """Chunk starts, with a progress bar when there is more than one chunk."""
+def _chunks(n_world: int, chunk: int, desc: str, bars: bool = True):
+    """Chunk starts, with a progress bar when there is more than one chunk (and ``bars``)."""
     from tqdm import tqdm
 
     starts = range(0, n_world, chunk)
-    return tqdm(starts, desc=desc, unit="chunk", disable=len(starts) <= 1, leave=False)
+    return tqdm(starts, desc=desc, unit="chunk", disable=not bars or len(starts) <= 1, leave=False)
 
 
 def _copy_model(model):
@@ -534,7 +552,7 @@ def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[
 
 
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
-                  collider: str = "prisms", gathers: bool = False) -> PendingRecording:
+                  collider: str = "prisms", gathers: bool = False, bars: bool = True) -> PendingRecording:
     """Dispatches the batch in chunks over the batch mesh of every local device
     (``foothold.devices``): a chunk is ``devices.device_batch`` worlds per device (on XLA:CPU at
     most ``MJX_CPU_CHUNK[collider]``), the last one padded with copies of the last world so
@@ -556,7 +574,7 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
     def run() -> Recording:
         runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh, gathers=gathers)
         parts = []
-        for start in _chunks(n_world, chunk, "MJX rollout"):
+        for start in _chunks(n_world, chunk, "MJX rollout", bars):
             out = runner(*placed.pop(start))  # the chunk's inputs are freed once it has run
             parts.append(Recording(*(np.asarray(f)[:min(chunk, n_world - start)] for f in out)))
         return Recording(*(np.concatenate(f, axis=0) for f in zip(*parts)))
