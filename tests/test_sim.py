@@ -173,7 +173,8 @@ def test_engine_progress_bars_follow_progress_bars_switch(model, capsys):
         quiet = sim.simulate(*args, backend="c")
     assert "MuJoCo C rollout" not in capsys.readouterr().err
     assert np.array_equal(loud.feet, quiet.feet)
-    assert "MuJoCo C rollout" in (sim.simulate(*args, backend="c"), capsys.readouterr().err)[1]  # restored
+    sim.simulate(*args, backend="c")  # after the block: the bar is back
+    assert "MuJoCo C rollout" in capsys.readouterr().err
 
 
 def test_mujoco_c_worker_error_surfaces(model):
