@@ -2,7 +2,7 @@
 without MJX's tree sums and hinge quaternions as gathers, with or without XLA's deterministic
 GPU ops: times and a hash of the recording (physics.md §6).
 
-    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gathers}[_cb][_nodet] N
+    PYTHONPATH=src python benchmarks/mjx_solver_loop.py {while,fixed,gathers}[_cb][_tg0][_nodet] N
 
 ``fixed`` runs ``mujoco.mjx._src.solver.solve`` with its ``while_loop`` replaced by a
 ``fori_loop`` of ``opt.iterations`` steps in which worlds that are done keep their state (what
@@ -13,7 +13,10 @@ while loop) runs the trials with ``SimConfig.mjx_gathers`` (``foothold.mjx_gathe
 ``--xla_gpu_deterministic_ops`` (which the sweeps set, ``collect.request_deterministic_xla``).
 ``*_cb*`` adds ``while`` and ``conditional`` to the commands XLA records into CUDA graphs
 (``--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL``): the same kernels, so the same bits,
-with the loops' conditions evaluated on the device instead of read back to the host.
+with the loops' conditions evaluated on the device instead of read back to the host. ``*_tg0*``
+turns off XLA's Triton GEMM fusions (``--xla_gpu_enable_triton_gemm=false``): with deterministic
+ops XLA takes the first of its tiling configs instead of autotuning them, and the dots go to
+cuBLAS instead.
 Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
 ``$OUT/rec_<variant>_<N>.npz`` for comparing variants.
 """
@@ -57,6 +60,8 @@ if variant.startswith("fixed"):
 flags = [] if variant.endswith("nodet") else ["--xla_gpu_deterministic_ops=true"]
 if "_cb" in variant:
     flags.append("--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL")
+if "_tg0" in variant:
+    flags.append("--xla_gpu_enable_triton_gemm=false")
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + flags).strip()
 import numpy as np
 from foothold import trials, sim, bench_stages
@@ -70,7 +75,7 @@ t = time.perf_counter(); rec = trials.rollout(model, hfield, plan, config, qvel0
 h = hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in rec)).hexdigest()[:16]
 out = dict(variant=variant, n=n, first_s=round(first, 2), run_s=round(run, 3), env_steps_per_s=round(n * 950 / run),
            hash=h, finite=int(np.sum(rec.finite)), slide_path_sum=float(np.nansum(rec.slide_path)),
-           device=str(jax.devices()[0].device_kind))
+           device=str(jax.devices()[0].device_kind), xla_flags=os.environ["XLA_FLAGS"])
 print(json.dumps(out))
 folder = os.environ.get("OUT", "/tmp")
 with open(os.path.join(folder, "solver.jsonl"), "a") as f:
