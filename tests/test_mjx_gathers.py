@@ -1,5 +1,7 @@
 """MJX's tree sums and hinge quaternions without scatters (foothold.mjx_gathers)."""
 
+import threading
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +14,12 @@ from foothold import mjx_collision, mjx_gathers, sim, trials
 
 def _scatters(fn, *args) -> int:
     return sum("scatter" in line for line in jax.jit(fn).lower(*args).as_text().splitlines())
+
+
+def _scatter_ops(fn, *args) -> tuple[int, int]:
+    """(scatters, scatters not marked unique_indices) in fn's lowered StableHLO."""
+    ops = [line for line in jax.jit(fn).lower(*args).as_text().splitlines() if "stablehlo.scatter" in line]
+    return len(ops), sum("unique_indices = true" not in line for line in ops)
 
 
 def test_fixed_segment_sum_is_segment_sum_without_a_scatter():
@@ -54,8 +62,9 @@ def test_use_swaps_mjx_s_names_for_the_block_only():
 
 
 def test_stance_step_loses_its_tree_and_quaternion_scatters_and_keeps_its_physics():
-    """The stance world's mjx.step traced inside the block has 13 of MJX's 65 scatters, and
-    one step from a standing pose gives MJX's state to float32 round-off."""
+    """The stance world's mjx.step traced inside the block has 12 of MJX's 65 scatters, each
+    marked unique_indices, and one step from a standing pose gives MJX's state to float32
+    round-off."""
     config = trials.TrialConfig(backend="mjx")
     model = trials.world_model(config)
     mx = mjx.put_model(model)
@@ -67,7 +76,9 @@ def test_stance_step_loses_its_tree_and_quaternion_scatters_and_keeps_its_physic
         with mjx_gathers.use():
             fixed = jax.jit(lambda m, d: mjx.step(m, d))
             n_fixed, out_fixed = _scatters(fixed, mx, d), fixed(mx, d)
-    assert (n_plain, n_fixed) == (65, 13)
+        ops_plain, ops_fixed = _scatter_ops(plain, mx, d), _scatter_ops(fixed, mx, d)
+    assert (n_plain, n_fixed) == (65, 12)
+    assert ops_plain == (65, 59) and ops_fixed == (12, 0)  # all left are marked unique: none to make deterministic
     for name in ("qpos", "qvel", "qacc", "xpos", "qfrc_bias"):
         np.testing.assert_allclose(getattr(out_fixed, name), getattr(out_plain, name), rtol=1e-4, atol=1e-5,
                                    err_msg=name)
@@ -92,3 +103,49 @@ def test_sim_config_refuses_a_non_boolean_gathers_flag():
     for bad in (2, "yes", "1", None, 0.5):
         with pytest.raises(ValueError, match="mjx_gathers must be True or False"):
             sim.SimConfig(mjx_gathers=bad)
+
+
+def _inside(fn, *args):
+    """fn(*args) jitted and traced inside the block: (its value, (scatters, not unique))."""
+    with mjx_gathers.use():
+        return jax.jit(fn)(*args), _scatter_ops(fn, *args)
+
+
+def test_static_indices_scatter_as_unique_or_by_gathers_with_jax_s_numbers():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(7, 3)), jnp.float32)
+    y = jnp.asarray(rng.normal(size=(5, 3)), jnp.float32)
+    distinct, repeated = np.array([4, 0, 6, 2, 1]), np.array([3, 0, 3, 6, 3])
+    got, ops = _inside(lambda x, y: x.at[distinct].set(y), x, y)
+    assert ops == (1, 0) and np.array_equal(got, x.at[distinct].set(y))  # marked unique, same numbers
+    got, ops = _inside(lambda x, y: x.at[distinct].add(y), x, y)
+    assert ops == (1, 0) and np.array_equal(got, x.at[distinct].add(y))
+    got, ops = _inside(lambda x, y: x.at[repeated].add(y), x, y)  # row 3 three times: gathers, in index order
+    assert ops == (0, 0)
+    np.testing.assert_allclose(got, x.at[repeated].add(y), rtol=1e-6, atol=1e-6)
+    got, ops = _inside(lambda x: x.at[(np.array([0, 1]), np.array([2, 2]))].set(1.0), x)  # a tuple of arrays
+    assert ops == (1, 0) and np.array_equal(got, x.at[(np.array([0, 1]), np.array([2, 2]))].set(1.0))
+    got, ops = _inside(lambda x, y: x.at[repeated].set(y), x, y)  # a repeated set: jax's own
+    assert ops == (1, 1)
+    with mjx_gathers.use():  # jax's own again outside the block's thread
+        result = []
+        worker = threading.Thread(target=lambda: result.append(_scatter_ops(lambda x, y: x.at[distinct].set(y), x, y)))
+        worker.start()
+        worker.join()
+    assert result == [(1, 1)]
+    assert _scatter_ops(lambda x, y: x.at[distinct].set(y), x, y) == (1, 1)  # and after the block
+
+
+def test_traced_indices_scatter_as_unique_or_as_a_masked_sum_with_jax_s_numbers():
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(6, 2)), jnp.float32)
+    y = jnp.asarray(rng.normal(size=(8, 2)), jnp.float32)
+    ids = jnp.asarray([5, 0, 5, -1, 2, 9, 0, -7])  # repeats, a negative id (row 5) and out-of-range ids (dropped)
+    got, ops = _inside(lambda x, y, i: x.at[i].add(y), x, y, ids)
+    assert ops == (0, 0)
+    np.testing.assert_allclose(got, x.at[ids].add(y), rtol=1e-6, atol=1e-6)
+    one = jnp.asarray([4])
+    got, ops = _inside(lambda x, y, i: x.at[i].set(y[:1]), x, y, one)  # one position: unique
+    assert ops == (1, 0) and np.array_equal(got, x.at[one].set(y[:1]))
+    got, ops = _inside(lambda x, y, i: x.at[i].set(y), x, y, ids)  # a traced set of many: jax's own
+    assert ops == (1, 1)

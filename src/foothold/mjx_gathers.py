@@ -11,6 +11,15 @@ known when it is traced. Two sources hold 52 of them:
 - ``math.axis_angle_to_quat`` builds each hinge's quaternion with ``jp.insert``, which lowers to
   a scatter: a concatenate gives the same numbers (20 scatters).
 
+Of the 13 scatters left, 6 are marked ``unique_indices`` by JAX itself (an integer or a slice).
+The other 7 index with numpy arrays: the sensors' addresses, a transmission's dofs, the
+pyramid's force rows, the mass matrix's sparsity mask, and the contact forces summed into their
+bodies. While the block's thread traces, :func:`_scatter_update` looks at such an index: where
+its positions are distinct it marks the scatter ``unique_indices`` (the same numbers, and a
+scatter that XLA need not make deterministic), and where an ``add`` hits a position more than
+once it adds the updates to it one by one, in index order, by gathers (what XLA's serial scatter
+does). So no scatter of the step is left for XLA to rewrite.
+
 :func:`use` swaps both in for the duration of a ``with`` block, as ``mjx_collision.use`` does
 for the collider: MJX looks them up while a step is traced, so trace inside the block; a
 compiled program keeps them. The sums' order changes, so the results differ from MJX's own by
@@ -25,6 +34,10 @@ import threading
 import jax
 import jax.numpy as jp
 import numpy as np
+try:
+    from jax._src.ops import scatter as jax_scatter  # private: the .at[] updates' common path
+except ImportError:  # another jax layout: its scatters stay as they are (the gathers above still apply)
+    jax_scatter = None
 from mujoco.mjx._src import math, scan
 
 from foothold import mjx_collision
@@ -45,17 +58,79 @@ def fixed_segment_sum(x, segment_ids, num_segments: int, **unused):
     are dropped, as ``segment_sum`` drops them."""
     if unused or not isinstance(segment_ids, np.ndarray):  # a traced id array or another option
         return jax.ops.segment_sum(x, segment_ids, num_segments, **unused)
-    ids = np.asarray(segment_ids).ravel()
-    rows = [np.flatnonzero(ids == k) for k in range(num_segments)]
-    width = max([len(r) for r in rows] + [1])
-    table = np.full((num_segments, width), x.shape[0], np.int32)  # x.shape[0]: a row of zeros
-    for k, r in enumerate(rows):
-        table[k, :len(r)] = r
+    table = _gather_table(np.asarray(segment_ids).ravel(), num_segments, x.shape[0])  # x.shape[0]: zeros
     padded = jp.concatenate([x, jp.zeros((1,) + x.shape[1:], x.dtype)])
     out = padded[table[:, 0]]
-    for j in range(1, width):
+    for j in range(1, table.shape[1]):
         out = out + padded[table[:, j]]
     return out
+
+
+def _gather_table(ids: np.ndarray, n: int, fill: int) -> np.ndarray:
+    """Row k lists the positions of ``ids`` equal to k, in order, padded with ``fill``."""
+    rows = [np.flatnonzero(ids == k) for k in range(n)]
+    table = np.full((n, max([len(r) for r in rows] + [1])), fill, np.int32)
+    for k, r in enumerate(rows):
+        table[k, :len(r)] = r
+    return table
+
+
+def _static_positions(idx, shape) -> np.ndarray | None:
+    """The flat positions of the elements ``x[idx]`` selects, where ``idx`` holds no JAX array
+    (numpy arrays, integers, slices, None, Ellipsis); None where it does or numpy refuses it."""
+    parts = idx if isinstance(idx, tuple) else (idx,)
+    for p in parts:
+        bounds = (p.start, p.stop, p.step) if isinstance(p, slice) else (p,)
+        if any(isinstance(b, jax.Array) for b in bounds):  # a tracer is a jax.Array too
+            return None
+    try:
+        return np.arange(int(np.prod(shape)), dtype=np.int64).reshape(shape)[idx]
+    except (IndexError, TypeError, ValueError):
+        return None
+
+
+_ORIGINAL_SCATTER_UPDATE = getattr(jax_scatter, "_scatter_update", None)
+_OWNER: list[int] = []  # the thread inside the block: other threads trace jax's own scatters
+
+
+def _scatter_update(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs):
+    """``jax._src.ops.scatter._scatter_update`` (every ``.at[idx].set/add/mul/...``), with a
+    static index's scatter marked ``unique_indices`` where its positions are distinct, and a
+    static ``add`` with repeated positions of the leading axis done as gathers and adds in index
+    order. Other threads, other indices and other options go to JAX's own."""
+    if unique_indices or not _OWNER or _OWNER[-1] != threading.get_ident():
+        return _ORIGINAL_SCATTER_UPDATE(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs)
+    shape = np.shape(x)
+    positions = _static_positions(idx, shape)
+    plain = not args and all(kwargs.get(k, d) is d for k, d in (("mode", None), ("out_sharding", None)))
+    plain = plain and kwargs.get("normalize_indices", True) is True and set(kwargs) <= {"mode", "out_sharding",
+                                                                                        "normalize_indices"}
+    traced_rows = (positions is None and isinstance(idx, jax.Array) and idx.ndim == 1 and len(shape) >= 1
+                   and jp.issubdtype(idx.dtype, jp.integer))  # a traced index of the leading axis
+    if traced_rows and idx.size == 1:
+        unique_indices = True  # one position
+    elif traced_rows and scatter_op is jax.lax.scatter_add and plain and jp.result_type(x, y) == jp.result_type(x):
+        # each row's sum over a one-hot mask, a reduction instead of a scatter (ids out of range dropped)
+        x = jp.asarray(x)
+        updates = jp.broadcast_to(jp.asarray(y, x.dtype), (idx.size,) + shape[1:])
+        rows = jp.where(idx < 0, idx + shape[0], idx)
+        hit = (rows[None, :] == jp.arange(shape[0])[:, None]).reshape((shape[0], idx.size) + (1,) * (len(shape) - 1))
+        return x + jp.sum(jp.where(hit, updates[None], jp.zeros((), x.dtype)), axis=1)
+    elif positions is None or positions.size == 0:
+        pass
+    elif np.unique(positions).size == positions.size:
+        unique_indices = True
+    elif (scatter_op is jax.lax.scatter_add and isinstance(idx, np.ndarray) and idx.ndim == 1
+          and np.issubdtype(idx.dtype, np.integer) and np.all((idx >= 0) & (idx < shape[0]))
+          and plain and jp.result_type(x, y) == jp.result_type(x)):
+        x = jp.asarray(x)
+        updates = jp.broadcast_to(jp.asarray(y, x.dtype), (idx.size,) + shape[1:])
+        padded = jp.concatenate([updates, jp.zeros((1,) + shape[1:], x.dtype)])  # row idx.size: zeros
+        out = x
+        for column in _gather_table(idx, shape[0], idx.size).T:
+            out = out + padded[column]
+        return out
+    return _ORIGINAL_SCATTER_UPDATE(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs)
 
 
 def axis_angle_to_quat(axis: jax.Array, angle: jax.Array) -> jax.Array:
@@ -111,9 +186,15 @@ def use(enabled: bool = True):
         return
     check_mjx()
     with _LOCK:
-        before = scan.jax, math.axis_angle_to_quat
+        before = scan.jax, math.axis_angle_to_quat, getattr(jax_scatter, "_scatter_update", None)
         scan.jax, math.axis_angle_to_quat = _Jax(), axis_angle_to_quat
+        if before[2] is not None:
+            jax_scatter._scatter_update = _scatter_update
+        _OWNER.append(threading.get_ident())
         try:
             yield
         finally:
-            scan.jax, math.axis_angle_to_quat = before
+            _OWNER.pop()
+            scan.jax, math.axis_angle_to_quat = before[:2]
+            if before[2] is not None:
+                jax_scatter._scatter_update = before[2]
