@@ -12,13 +12,14 @@ known when it is traced. Two sources hold 52 of them:
   a scatter: a concatenate gives the same numbers (20 scatters).
 
 Of the 13 scatters left, 6 are marked ``unique_indices`` by JAX itself (an integer or a slice).
-The other 7 index with numpy arrays: the sensors' addresses, a transmission's dofs, the
-pyramid's force rows, the mass matrix's sparsity mask, and the contact forces summed into their
-bodies. While the block's thread traces, :func:`_scatter_update` looks at such an index: where
-its positions are distinct it marks the scatter ``unique_indices`` (the same numbers, and a
-scatter that XLA need not make deterministic), and where an ``add`` hits a position more than
-once it adds the updates to it one by one, in index order, by gathers (what XLA's serial scatter
-does). So no scatter of the step is left for XLA to rewrite.
+Of the other 7, five index with numpy arrays (the three sensor stages' addresses, the pyramid's
+force rows, the mass matrix's sparsity mask), a transmission writes one traced position, and
+the contact forces are added into their bodies at traced, repeated rows. While the block's
+thread traces, :func:`_scatter_update` marks a scatter ``unique_indices`` where its positions
+are distinct or it writes one position (the same numbers, and a scatter that XLA need not make
+deterministic), adds a numpy index's repeated updates one by one, in index order, by gathers
+(the order of XLA's serial scatter), and sums a traced index's repeated adds as a masked sum.
+So no scatter of the step is left for XLA to rewrite.
 
 :func:`use` swaps both in for the duration of a ``with`` block, as ``mjx_collision.use`` does
 for the collider: MJX looks them up while a step is traced, so trace inside the block; a
@@ -94,10 +95,11 @@ _OWNER: list[int] = []  # the thread inside the block: other threads trace jax's
 
 
 def _scatter_update(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs):
-    """``jax._src.ops.scatter._scatter_update`` (every ``.at[idx].set/add/mul/...``), with a
-    static index's scatter marked ``unique_indices`` where its positions are distinct, and a
-    static ``add`` with repeated positions of the leading axis done as gathers and adds in index
-    order. Other threads, other indices and other options go to JAX's own."""
+    """``jax._src.ops.scatter._scatter_update`` (every ``.at[idx].set/add/mul/...``), with the
+    scatter marked ``unique_indices`` where a numpy index's positions are distinct or a traced
+    index of the leading axis has one element; an ``add`` at repeated rows of the leading axis
+    done as gathers and adds in index order (numpy index) or a masked sum (traced index). Other
+    threads, other indices and other options go to JAX's own."""
     if unique_indices or not _OWNER or _OWNER[-1] != threading.get_ident():
         return _ORIGINAL_SCATTER_UPDATE(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs)
     shape = np.shape(x)
