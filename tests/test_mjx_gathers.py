@@ -111,7 +111,7 @@ def _inside(fn, *args):
         return jax.jit(fn)(*args), _scatter_ops(fn, *args)
 
 
-def test_static_indices_scatter_as_unique_or_by_gathers_with_jax_s_numbers():
+def test_static_indices_scatter_as_unique_or_as_a_masked_sum_with_jax_s_numbers():
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(7, 3)), jnp.float32)
     y = jnp.asarray(rng.normal(size=(5, 3)), jnp.float32)
@@ -120,7 +120,7 @@ def test_static_indices_scatter_as_unique_or_by_gathers_with_jax_s_numbers():
     assert ops == (1, 0) and np.array_equal(got, x.at[distinct].set(y))  # marked unique, same numbers
     got, ops = _inside(lambda x, y: x.at[distinct].add(y), x, y)
     assert ops == (1, 0) and np.array_equal(got, x.at[distinct].add(y))
-    got, ops = _inside(lambda x, y: x.at[repeated].add(y), x, y)  # row 3 three times: gathers, in index order
+    got, ops = _inside(lambda x, y: x.at[repeated].add(y), x, y)  # row 3 three times: a masked sum
     assert ops == (0, 0)
     np.testing.assert_allclose(got, x.at[repeated].add(y), rtol=1e-6, atol=1e-6)
     got, ops = _inside(lambda x: x.at[(np.array([0, 1]), np.array([2, 2]))].set(1.0), x)  # a tuple of arrays

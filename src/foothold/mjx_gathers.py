@@ -17,9 +17,8 @@ force rows, the mass matrix's sparsity mask), a transmission writes one traced p
 the contact forces are added into their bodies at traced, repeated rows. While the block's
 thread traces, :func:`_scatter_update` marks a scatter ``unique_indices`` where its positions
 are distinct or it writes one position (the same numbers, and a scatter that XLA need not make
-deterministic), adds a numpy index's repeated updates one by one, in index order, by gathers
-(the order of XLA's serial scatter), and sums a traced index's repeated adds as a masked sum.
-So no scatter of the step is left for XLA to rewrite.
+deterministic), and sums the updates of an ``add`` at repeated rows as a masked sum. So no
+scatter of the step is left for XLA to rewrite.
 
 :func:`use` swaps both in for the duration of a ``with`` block, as ``mjx_collision.use`` does
 for the collider: MJX looks them up while a step is traced, so trace inside the block; a
@@ -30,6 +29,7 @@ round-off (docs/design/physics.md §6 for the speed and the agreement with MuJoC
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 
 import jax
@@ -59,21 +59,17 @@ def fixed_segment_sum(x, segment_ids, num_segments: int, **unused):
     are dropped, as ``segment_sum`` drops them."""
     if unused or not isinstance(segment_ids, np.ndarray):  # a traced id array or another option
         return jax.ops.segment_sum(x, segment_ids, num_segments, **unused)
-    table = _gather_table(np.asarray(segment_ids).ravel(), num_segments, x.shape[0])  # x.shape[0]: zeros
-    padded = jp.concatenate([x, jp.zeros((1,) + x.shape[1:], x.dtype)])
-    out = padded[table[:, 0]]
-    for j in range(1, table.shape[1]):
-        out = out + padded[table[:, j]]
-    return out
-
-
-def _gather_table(ids: np.ndarray, n: int, fill: int) -> np.ndarray:
-    """Row k lists the positions of ``ids`` equal to k, in order, padded with ``fill``."""
-    rows = [np.flatnonzero(ids == k) for k in range(n)]
-    table = np.full((n, max([len(r) for r in rows] + [1])), fill, np.int32)
+    ids = np.asarray(segment_ids).ravel()
+    rows = [np.flatnonzero(ids == k) for k in range(num_segments)]
+    width = max([len(r) for r in rows] + [1])
+    table = np.full((num_segments, width), x.shape[0], np.int32)  # x.shape[0]: a row of zeros
     for k, r in enumerate(rows):
         table[k, :len(r)] = r
-    return table
+    padded = jp.concatenate([x, jp.zeros((1,) + x.shape[1:], x.dtype)])
+    out = padded[table[:, 0]]
+    for j in range(1, width):
+        out = out + padded[table[:, j]]
+    return out
 
 
 def _static_positions(idx, shape) -> np.ndarray | None:
@@ -96,43 +92,30 @@ _OWNER: list[int] = []  # the thread inside the block: other threads trace jax's
 
 def _scatter_update(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs):
     """``jax._src.ops.scatter._scatter_update`` (every ``.at[idx].set/add/mul/...``), with the
-    scatter marked ``unique_indices`` where a numpy index's positions are distinct or a traced
-    index of the leading axis has one element; an ``add`` at repeated rows of the leading axis
-    done as gathers and adds in index order (numpy index) or a masked sum (traced index). Other
-    threads, other indices and other options go to JAX's own."""
+    scatter marked ``unique_indices`` where a numpy index's positions are distinct or an index of
+    the leading axis has one element, and an ``add`` at repeated rows of the leading axis done as
+    a masked sum. Other threads, other indices and other options go to JAX's own."""
+    jax_s_own = functools.partial(_ORIGINAL_SCATTER_UPDATE, x, idx, y, scatter_op, indices_are_sorted)
     if unique_indices or not _OWNER or _OWNER[-1] != threading.get_ident():
-        return _ORIGINAL_SCATTER_UPDATE(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs)
+        return jax_s_own(unique_indices, *args, **kwargs)
     shape = np.shape(x)
     positions = _static_positions(idx, shape)
-    plain = not args and all(kwargs.get(k, d) is d for k, d in (("mode", None), ("out_sharding", None)))
-    plain = plain and kwargs.get("normalize_indices", True) is True and set(kwargs) <= {"mode", "out_sharding",
-                                                                                        "normalize_indices"}
-    traced_rows = (positions is None and isinstance(idx, jax.Array) and idx.ndim == 1 and len(shape) >= 1
-                   and jp.issubdtype(idx.dtype, jp.integer))  # a traced index of the leading axis
-    if traced_rows and idx.size == 1:
-        unique_indices = True  # one position
-    elif traced_rows and scatter_op is jax.lax.scatter_add and plain and jp.result_type(x, y) == jp.result_type(x):
+    if positions is not None and (positions.size == 0 or np.unique(positions).size == positions.size):
+        return jax_s_own(positions.size > 0, *args, **kwargs)  # distinct positions, or none at all
+    rows = (isinstance(idx, (np.ndarray, jax.Array)) and idx.ndim == 1 and len(shape) >= 1
+            and jp.issubdtype(idx.dtype, jp.integer))  # an index of the leading axis
+    if rows and idx.size == 1:
+        return jax_s_own(True, *args, **kwargs)  # one position
+    plain = (not args and set(kwargs) <= {"mode", "out_sharding", "normalize_indices"} and kwargs.get("mode") is None
+             and kwargs.get("out_sharding") is None and kwargs.get("normalize_indices", True) is True)
+    if rows and plain and scatter_op is jax.lax.scatter_add and jp.result_type(x, y) == jp.result_type(x):
         # each row's sum over a one-hot mask, a reduction instead of a scatter (ids out of range dropped)
-        x = jp.asarray(x)
+        x, idx = jp.asarray(x), jp.asarray(idx)
         updates = jp.broadcast_to(jp.asarray(y, x.dtype), (idx.size,) + shape[1:])
-        rows = jp.where(idx < 0, idx + shape[0], idx)
-        hit = (rows[None, :] == jp.arange(shape[0])[:, None]).reshape((shape[0], idx.size) + (1,) * (len(shape) - 1))
+        ids = jp.where(idx < 0, idx + shape[0], idx)
+        hit = (ids[None, :] == jp.arange(shape[0])[:, None]).reshape((shape[0], idx.size) + (1,) * (len(shape) - 1))
         return x + jp.sum(jp.where(hit, updates[None], jp.zeros((), x.dtype)), axis=1)
-    elif positions is None or positions.size == 0:
-        pass
-    elif np.unique(positions).size == positions.size:
-        unique_indices = True
-    elif (scatter_op is jax.lax.scatter_add and isinstance(idx, np.ndarray) and idx.ndim == 1
-          and np.issubdtype(idx.dtype, np.integer) and np.all((idx >= 0) & (idx < shape[0]))
-          and plain and jp.result_type(x, y) == jp.result_type(x)):
-        x = jp.asarray(x)
-        updates = jp.broadcast_to(jp.asarray(y, x.dtype), (idx.size,) + shape[1:])
-        padded = jp.concatenate([updates, jp.zeros((1,) + shape[1:], x.dtype)])  # row idx.size: zeros
-        out = x
-        for column in _gather_table(idx, shape[0], idx.size).T:
-            out = out + padded[column]
-        return out
-    return _ORIGINAL_SCATTER_UPDATE(x, idx, y, scatter_op, indices_are_sorted, unique_indices, *args, **kwargs)
+    return jax_s_own(False, *args, **kwargs)
 
 
 def axis_angle_to_quat(axis: jax.Array, angle: jax.Array) -> jax.Array:
