@@ -671,42 +671,53 @@ def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, con
     marks_arr = jnp.asarray(marks)
     n_marks = len(marks)
 
-    def one_world(m, qpos0, qvel0, ctrl):
+    def start(m, qpos0, qvel0):
         d = mjx.make_data(m, impl=impl).replace(qpos=qpos0, qvel=qvel0)
         # per mark: foot centres, foot sliding and its path length since step 0, trunk pose
         rec0 = (jnp.zeros((n_marks, 6, 3)), jnp.zeros((n_marks, 6, 3)), jnp.zeros((n_marks, 6)),
                 jnp.zeros((n_marks, 7)))
         slide0 = (jnp.zeros((6, 3)), jnp.zeros(6), contact.initial_hold(6))
-        carry0 = (d, slide0, rec0, jnp.float32(jnp.inf), jnp.float32(1.0), jnp.bool_(True))
+        return (d, slide0, rec0, jnp.float32(jnp.inf), jnp.float32(1.0), jnp.bool_(True))
 
-        def step(carry, xs):
-            d, (slide, path, held), (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite = carry
-            k, u = xs
-            d = mjx.step(m, d.replace(ctrl=u))
-            vel, omega, found, normal = contact.mjx_foot_contacts(m, d, slots, tibias, sites)
-            held, touching, normal = contact.hold_contacts(held, found, normal, hold)
-            v_slip = contact.slip_velocity(contact.FootContacts(vel, omega, normal, touching))
-            slide = slide + v_slip * dt
-            path = path + jnp.linalg.norm(v_slip, axis=-1) * dt
-            hit = (marks_arr == k)[:, None]
-            feet_rec = jnp.where(hit[:, :, None], d.site_xpos[sites][None], feet_rec)
-            slide_rec = jnp.where(hit[:, :, None], slide[None], slide_rec)
-            path_rec = jnp.where(hit, path[None], path_rec)
-            pose_rec = jnp.where(hit, d.qpos[:7][None], pose_rec)
-            finite = finite & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-            min_z = jnp.minimum(min_z, d.qpos[2])
-            min_up = jnp.minimum(min_up, _upright(d.qpos[3:7]))
-            return (d, (slide, path, held), (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite), None
+    def step(m, carry, k, u):
+        d, (slide, path, held), (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite = carry
+        d = mjx.step(m, d.replace(ctrl=u))
+        vel, omega, found, normal = contact.mjx_foot_contacts(m, d, slots, tibias, sites)
+        held, touching, normal = contact.hold_contacts(held, found, normal, hold)
+        v_slip = contact.slip_velocity(contact.FootContacts(vel, omega, normal, touching))
+        slide = slide + v_slip * dt
+        path = path + jnp.linalg.norm(v_slip, axis=-1) * dt
+        hit = (marks_arr == k)[:, None]
+        feet_rec = jnp.where(hit[:, :, None], d.site_xpos[sites][None], feet_rec)
+        slide_rec = jnp.where(hit[:, :, None], slide[None], slide_rec)
+        path_rec = jnp.where(hit, path[None], path_rec)
+        pose_rec = jnp.where(hit, d.qpos[:7][None], pose_rec)
+        finite = finite & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        min_z = jnp.minimum(min_z, d.qpos[2])
+        min_up = jnp.minimum(min_up, _upright(d.qpos[3:7]))
+        return (d, (slide, path, held), (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite)
 
-        (d, _, (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite), _ = jax.lax.scan(
-            step, carry0, (jnp.arange(n_steps), ctrl))
+    def finish(carry):
+        _, _, (feet_rec, slide_rec, path_rec, pose_rec), min_z, min_up, finite = carry
         nan = jnp.float32(jnp.nan)
         return tuple(Recording(feet=feet_rec, slide=slide_rec, slide_path=path_rec,
                                trunk_pos=pose_rec[:, :3], trunk_quat=pose_rec[:, 3:7],
                                min_trunk_z=jnp.where(finite, min_z, nan),
                                min_upright=jnp.where(finite, min_up, nan), finite=finite))
 
-    batched = jax.vmap(one_world, in_axes=(in_axes, 0, 0, 0))
+    # the step is traced once, batched (vmap inside the scan): a vmapped scan would trace it
+    # unbatched first and then batch its jaxpr again, twice the tracing (physics.md §6)
+    batched_step = jax.vmap(step, in_axes=(in_axes, 0, None, 0))
+
+    def batched(m, qpos0, qvel0, ctrl):
+        carry0 = jax.vmap(start, in_axes=(in_axes, 0, 0))(m, qpos0, qvel0)
+
+        def body(carry, xs):
+            k, u = xs
+            return batched_step(m, carry, k, u), None
+
+        carry, _ = jax.lax.scan(body, carry0, (jnp.arange(n_steps), jnp.swapaxes(ctrl, 0, 1)))
+        return jax.vmap(finish)(carry)
 
     def run(hfield_data, qpos0, qvel0, ctrl):
         # MJX reads its collider table while tracing: ours for this trace only, then MJX's again
