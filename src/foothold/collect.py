@@ -365,6 +365,8 @@ def collect_primitives(
     deterministic_xla = request_deterministic_xla()  # before JAX starts (resolve_backend, the group)
     group.initialize()
     config = resolve_backend(config, backend)
+    if config.trial.backend != "c" and run_batch is None:  # mujoco.mjx's import while JAX starts the GPUs
+        _import_in_background("foothold.mjx_collision")
     if renders:  # before the sweep, not after it
         if config.trial.backend != "c":
             raise SweepConfigError(f"renders re-simulate feet in MuJoCo C and need a MuJoCo C sweep "
@@ -425,10 +427,10 @@ def collect_primitives(
 
 
 def _import_in_background(module: str):
-    """Imports ``module`` on a daemon thread while the sweep runs (an import that the sweep's end
-    would otherwise wait for: matplotlib's is a few tenths of a second, physics.md §6); the
-    sweep's own ``import`` of it later waits for this one under Python's module lock. Returns
-    the thread."""
+    """Imports ``module`` on a daemon thread while the sweep goes on (an import that the sweep
+    would otherwise wait for: mujoco.mjx's, about a second, while JAX starts its GPU backend;
+    matplotlib's, a few tenths of a second, off the sweep's end; physics.md §6); the sweep's own
+    ``import`` of it later waits for this one under Python's module lock. Returns the thread."""
     import importlib
     import threading
 
