@@ -351,3 +351,22 @@ def test_hfield_batch_blocks_give_the_plain_formulas_bits(n_world):
         got = sim.hfield_batch(heights)
         assert got.dtype == np.float32 and got.shape == (n_world, 63)
         np.testing.assert_array_equal(got.view(np.uint32), plain.reshape(n_world, -1).view(np.uint32))
+
+
+@pytest.mark.parametrize("where", [0, sim.HFIELD_BLOCK, 3 * sim.HFIELD_BLOCK - 6])
+def test_world_height_checks_over_blocks_find_any_bad_world(where):
+    """The checks read a batch of many blocks in threads: a NaN, an Inf or a height off the
+    vertical map in any one world is found, and the error names the whole batch's range."""
+    lo, hi = sim.Z_RANGE
+    heights = np.random.default_rng(where).uniform(lo, hi, size=(3 * sim.HFIELD_BLOCK - 5, 6, 6)).astype(np.float32)
+    assert sim.check_world_heights(heights) is not None
+    for bad in (np.nan, np.inf, -np.inf):
+        z = heights.copy()
+        z[where, 1, 4] = bad
+        with pytest.raises(TerrainError, match="NaN/Inf"):
+            sim.check_world_heights(z)
+    z = heights.copy()
+    z[where, 2, 3] = hi + 0.01
+    z[-1, 0, 0] = lo
+    with pytest.raises(TerrainError, match=rf"\[{lo:.4f}, {hi + 0.01:.4f}\] m fall outside"):
+        sim.hfield_batch(z)

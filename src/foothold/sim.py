@@ -192,13 +192,30 @@ def check_world_heights(heights: np.ndarray, z_range: tuple[float, float] = Z_RA
     z = np.asarray(heights)
     if z.ndim != 3:
         raise TerrainError(f"world heights must be (B, rows, cols), got shape {z.shape}")
-    if not np.all(np.isfinite(z)):
+    finite, lo, hi = _height_stats(z)
+    if not finite:
         raise TerrainError("world heights hold NaN/Inf")
-    lo, hi = float(z.min()), float(z.max())
     if lo < z_range[0] - 1e-7 or hi > z_range[1] + 1e-7:
         raise TerrainError(f"world heights [{lo:.4f}, {hi:.4f}] m fall outside the fixed hfield "
                            f"range [{z_range[0]}, {z_range[1]}] m")
     return z
+
+
+def _height_stats(z: np.ndarray) -> tuple[bool, float, float]:
+    """Whether every height of ``z`` (B, rows, cols) is finite, and their min and max: block by
+    block of :data:`HFIELD_BLOCK` worlds on the host's threads (numpy releases the GIL), since
+    a GPU shard's heights are a gigabyte that one thread would read three times."""
+    def stats(block: np.ndarray) -> tuple[bool, float, float]:
+        return bool(np.isfinite(block).all()), float(block.min()), float(block.max())
+
+    if z.shape[0] <= HFIELD_BLOCK:
+        return stats(z)
+    from concurrent.futures import ThreadPoolExecutor
+
+    blocks = [z[i:i + HFIELD_BLOCK] for i in range(0, z.shape[0], HFIELD_BLOCK)]
+    with ThreadPoolExecutor(min(len(blocks), os.cpu_count() or 1)) as pool:
+        parts = list(pool.map(stats, blocks))
+    return all(p[0] for p in parts), min(p[1] for p in parts), max(p[2] for p in parts)
 
 
 def hfield_batch(heights: np.ndarray, z_range: tuple[float, float] = Z_RANGE) -> np.ndarray:
