@@ -185,14 +185,18 @@ def primitive_batch(variants: Sequence[tuple[str, float, float]], offsets, direc
     n = len(variants)
     if offsets.shape != (n, 6, 2):
         raise TrialError(f"offsets must be ({n}, 6, 2) metres, got {offsets.shape}")
-    heights = np.zeros((n,) + WORLD_SHAPE, np.float32)
+    # a sweep's shard repeats a few hundred variants: each one's world is built once
+    index, worlds = np.empty(n, np.intp), {}
+    for b, variant in enumerate(variants):
+        index[b] = worlds.setdefault(tuple(variant), len(worlds))
+    distinct = np.zeros((len(worlds),) + WORLD_SHAPE, np.float32)
     centres = world_xy_to_rc(nominal_world_footholds())
-    for b, (kind, height, rotation) in enumerate(variants):
+    for (kind, height, rotation), k in worlds.items():
         patch = primitive(kind, height, rotation, cell=WORLD_CELL)
         half = patch.shape[0] // 2
         for r, c in centres:
-            heights[b, r - half:r + half + 1, c - half:c + half + 1] = patch
-    return TrialBatch(heights=heights, footholds=nominal_world_footholds()[None] + offsets,
+            distinct[k, r - half:r + half + 1, c - half:c + half + 1] = patch
+    return TrialBatch(heights=distinct[index], footholds=nominal_world_footholds()[None] + offsets,
                       direction=np.asarray(directions, np.float64))
 
 
