@@ -147,6 +147,26 @@ def test_primitive_batch_places_six_copies():
     assert b.heights[0].sum() == pytest.approx(6 * primitive("peak", 0.04, 0).sum(), rel=1e-5)
 
 
+
+def test_primitive_batch_worlds_of_repeated_variants_are_their_own_copies():
+    """A variant that repeats in a batch (each distinct world is built once) gives every world
+    its six patches exactly, in worlds that share no memory."""
+    from foothold.terrain import primitive
+
+    variants = [("ridge", 0.02, 45), ("hole", 0.03, 0), ("ridge", 0.02, 45), ("step", 0.01, 90),
+                ("hole", 0.03, 0), ("ridge", 0.02, 45)]
+    b = trials.primitive_batch(variants, np.zeros((6, 6, 2)), [[1.0, 0.0]] * 6)
+    rc = trials.world_xy_to_rc(trials.nominal_world_footholds())
+    for world, (kind, height, rotation) in zip(b.heights, variants):
+        patch = primitive(kind, height, rotation, cell=trials.WORLD_CELL)
+        half = patch.shape[0] // 2
+        expected = np.zeros(trials.WORLD_SHAPE, np.float32)
+        for r, c in rc:
+            expected[r - half:r + half + 1, c - half:c + half + 1] = patch
+        np.testing.assert_array_equal(world, expected)
+    b.heights[0] += 1.0
+    assert np.array_equal(b.heights[2], b.heights[5]) and not np.array_equal(b.heights[0], b.heights[2])
+
 # --- physics acceptance (slow) -------------------------------------------------------------
 
 @pytest.mark.slow
