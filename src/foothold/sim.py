@@ -202,20 +202,21 @@ def check_world_heights(heights: np.ndarray, z_range: tuple[float, float] = Z_RA
 
 
 def _height_stats(z: np.ndarray) -> tuple[bool, float, float]:
-    """Whether every height of ``z`` (B, rows, cols) is finite, and their min and max: block by
-    block of :data:`HFIELD_BLOCK` worlds on the host's threads (numpy releases the GIL), since
-    a GPU shard's heights are a gigabyte that one thread would read three times."""
-    def stats(block: np.ndarray) -> tuple[bool, float, float]:
-        return bool(np.isfinite(block).all()), float(block.min()), float(block.max())
+    """Whether every height of ``z`` (B, rows, cols) is finite, and their min and max, world by
+    world in blocks of :data:`HFIELD_BLOCK` on the host's threads (``devices.host_map``; numpy
+    releases the GIL), since a GPU shard's heights are a gigabyte that one thread would read
+    three times."""
+    from foothold import devices
 
-    if z.shape[0] <= HFIELD_BLOCK:
-        return stats(z)
-    from concurrent.futures import ThreadPoolExecutor
+    if z.shape[0] == 0:  # numpy's own ValueError (no min of nothing), as the checks have always raised
+        return True, float(z.min()), float(z.max())
 
-    blocks = [z[i:i + HFIELD_BLOCK] for i in range(0, z.shape[0], HFIELD_BLOCK)]
-    with ThreadPoolExecutor(min(len(blocks), os.cpu_count() or 1)) as pool:
-        parts = list(pool.map(stats, blocks))
-    return all(p[0] for p in parts), min(p[1] for p in parts), max(p[2] for p in parts)
+    def stats(block: np.ndarray):
+        flat = block.reshape(block.shape[0], -1)
+        return np.isfinite(flat).all(axis=1), flat.min(axis=1), flat.max(axis=1)
+
+    finite, lo, hi = devices.host_map(stats, [z], chunk=HFIELD_BLOCK)
+    return bool(finite.all()), float(lo.min()), float(hi.max())
 
 
 def hfield_batch(heights: np.ndarray, z_range: tuple[float, float] = Z_RANGE) -> np.ndarray:
