@@ -8,6 +8,7 @@ each puts ``src`` on ``sys.path`` before importing this module, which sits besid
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -32,6 +33,15 @@ def sweep_sample(n_trials: int, seed: int = 0, offset: float = 0.02):
     angle = np.radians(45.0 * rng.integers(0, 8, n_trials))
     directions = np.stack([np.cos(angle), np.sin(angle)], axis=1)
     return variants, trials.primitive_batch(variants, offsets, directions)
+
+
+def array_digest(*arrays) -> str:
+    """16 hex digits of the sha256 of the arrays' bytes, one after the other (C order): the
+    bits a benchmark shows it kept."""
+    digest = hashlib.sha256()
+    for a in arrays:
+        digest.update(np.ascontiguousarray(a).tobytes())
+    return digest.hexdigest()[:16]
 
 
 def write_acceptance(report: dict, name: str, out=None, *, meta_key: str = "metadata") -> Path:

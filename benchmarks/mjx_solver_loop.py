@@ -20,7 +20,7 @@ cuBLAS instead.
 Prints one JSON line and appends it to ``$OUT/solver.jsonl``; the recording goes to
 ``$OUT/rec_<variant>_<N>.npz`` for comparing variants.
 """
-import sys, time, os, hashlib, json  # noqa: E401
+import sys, time, os, json  # noqa: E401
 variant, n = sys.argv[1], int(sys.argv[2])
 import jax, jax.numpy as jnp
 from mujoco.mjx._src import solver as S
@@ -65,6 +65,7 @@ if "_tg0" in variant:
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + flags).strip()
 import numpy as np
 from foothold import trials, sim, bench_stages
+from _common import array_digest  # after XLA_FLAGS: nothing here starts a backend
 config = trials.TrialConfig(backend="mjx").with_overrides(mjx_gathers=variant.startswith("gathers"))
 batch = trials.validate_batch(bench_stages.trial_batch(n))
 model = trials.world_model(config)
@@ -72,7 +73,7 @@ plan = trials.plan_trials(batch, config)
 hfield, qvel0 = sim.hfield_batch(batch.heights), np.zeros((n, model.nv))
 t = time.perf_counter(); rec = trials.rollout(model, hfield, plan, config, qvel0); first = time.perf_counter() - t
 t = time.perf_counter(); rec = trials.rollout(model, hfield, plan, config, qvel0); run = time.perf_counter() - t
-h = hashlib.sha256(b"".join(np.ascontiguousarray(x).tobytes() for x in rec)).hexdigest()[:16]
+h = array_digest(*rec)
 out = dict(variant=variant, n=n, first_s=round(first, 2), run_s=round(run, 3), env_steps_per_s=round(n * 950 / run),
            hash=h, finite=int(np.sum(rec.finite)), slide_path_sum=float(np.nansum(rec.slide_path)),
            device=str(jax.devices()[0].device_kind), xla_flags=os.environ["XLA_FLAGS"])

@@ -12,27 +12,17 @@ Writes benchmarks/acceptance/shard_plan_parts_<preset>_<shard trials>.json.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from _common import device_name, write_acceptance  # noqa: E402
+from _common import array_digest, device_name, write_acceptance  # noqa: E402
 
 from foothold import collect, sim, terrain, trials  # noqa: E402
 from foothold.runs import run_metadata  # noqa: E402
-
-
-def _digest(*arrays) -> str:
-    h = hashlib.sha256()
-    for a in arrays:
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()[:16]
 
 
 def main(argv=None) -> int:
@@ -61,12 +51,12 @@ def main(argv=None) -> int:
     for _ in range(args.repeats):
         batch = timed("primitive_batch", lambda: trials.primitive_batch(
             [grid[v] for v in plan.variant[rows]], plan.offset[rows], plan.direction[rows]),
-            lambda b: _digest(b.heights, b.footholds, b.direction))
+            lambda b: array_digest(b.heights, b.footholds, b.direction))
         checked = timed("validate_batch", lambda: trials.validate_batch(batch),
-                        lambda b: _digest(b.heights, b.footholds, b.direction))
+                        lambda b: array_digest(b.heights, b.footholds, b.direction))
         timed("plan_trials", lambda: trials.plan_trials(checked, config.trial),
-              lambda p: _digest(p.ctrl, p.qpos0, p.reachable))
-        timed("hfield_batch", lambda: sim.hfield_batch(checked.heights), _digest)
+              lambda p: array_digest(p.ctrl, p.qpos0, p.reachable))
+        timed("hfield_batch", lambda: sim.hfield_batch(checked.heights), array_digest)
     report = {
         "benchmark": "shard_plan_parts", "device": device_name("c"), "preset": args.preset,
         "shard_trials": int(len(rows)), "distinct_variants": int(len(set(plan.variant[rows].tolist()))),

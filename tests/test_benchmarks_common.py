@@ -73,3 +73,18 @@ def test_acceptance_reports_are_written_and_printed_without_their_metadata(bench
     assert json.loads(out.read_text()) == {"rho": 0.98, "meta": {"host": "x"}}
     printed = capsys.readouterr().out
     assert '"rho": 0.98' in printed and "host" not in printed and f"wrote {out}" in printed
+
+
+def test_array_digest_is_the_bytes_in_order(bench_common):
+    """array_digest: the sha256 of the arrays' C-order bytes one after the other, so a
+    transposed view, another order or one changed bit gives another digest."""
+    import hashlib
+
+    a, b = np.arange(6, dtype=np.float32).reshape(2, 3), np.ones(2, np.int32)
+    want = hashlib.sha256(a.tobytes() + b.tobytes()).hexdigest()[:16]
+    assert bench_common.array_digest(a, b) == want
+    assert bench_common.array_digest(a.T) == hashlib.sha256(np.ascontiguousarray(a.T).tobytes()).hexdigest()[:16]
+    assert bench_common.array_digest(b, a) != want
+    flipped = a.copy()
+    flipped.view(np.uint32)[0, 0] ^= 1
+    assert bench_common.array_digest(flipped, b) != want

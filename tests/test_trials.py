@@ -147,7 +147,6 @@ def test_primitive_batch_places_six_copies():
     assert b.heights[0].sum() == pytest.approx(6 * primitive("peak", 0.04, 0).sum(), rel=1e-5)
 
 
-
 def test_primitive_batch_worlds_of_repeated_variants_are_their_own_copies():
     """A variant that repeats in a batch (each distinct world is built once) gives every world
     its six patches exactly, in worlds that share no memory."""
@@ -166,6 +165,7 @@ def test_primitive_batch_worlds_of_repeated_variants_are_their_own_copies():
         np.testing.assert_array_equal(world, expected)
     b.heights[0] += 1.0
     assert np.array_equal(b.heights[2], b.heights[5]) and not np.array_equal(b.heights[0], b.heights[2])
+
 
 # --- physics acceptance (slow) -------------------------------------------------------------
 
