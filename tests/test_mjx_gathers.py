@@ -84,6 +84,22 @@ def test_stance_step_loses_its_tree_and_quaternion_scatters_and_keeps_its_physic
                                    err_msg=name)
 
 
+def test_the_trials_rollout_leaves_a_deterministic_gpu_build_no_scatter_to_order():
+    """The stance trials run with the gathers (trials.STANCE_PHYSICS): the rollout program a
+    sweep compiles, lowered for the trials' default physics, has only scatters marked unique."""
+    from foothold import devices
+
+    physics = trials.TrialConfig(backend="mjx").sim
+    assert physics.mjx_gathers and not sim.SimConfig().mjx_gathers  # other scenes keep MJX's own
+    model, n_steps = trials.world_model(trials.TrialConfig(backend="mjx")), 3
+    specs = [jax.ShapeDtypeStruct((2, *shape), jnp.float32) for shape in
+             ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))]
+    program = sim._rollout_program(model, n_steps, (n_steps - 1,), "jax", physics.mjx_contacts,
+                                   physics.mjx_collider, devices.batch_mesh(), physics.mjx_gathers)
+    scatters, not_unique = _scatter_ops(program, *specs)
+    assert scatters > 0 and not_unique == 0
+
+
 def test_a_changed_mjx_is_refused_before_anything_is_swapped(monkeypatch):
     mjx_gathers.check_mjx()
     assert mjx_gathers.fingerprint() == mjx_gathers.AUDITED_FINGERPRINT

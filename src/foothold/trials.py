@@ -61,11 +61,13 @@ class TrialError(ValueError):
     """A trial batch or configuration is malformed."""
 
 
-# The physics of the stance trials: MuJoCo's solver defaults (sim.SimConfig) with the three MJX-JAX
+# The physics of the stance trials: MuJoCo's solver defaults (sim.SimConfig) with the four MJX-JAX
 # throughput settings of docs/design/physics.md §6: the 18 joint-limit rows are never active in a
-# stance trial, and two contacts per foot with the triangle ("surface") collider keep MJX close to
-# MuJoCo C over the 280-trial parity sample.
-STANCE_PHYSICS = sim.SimConfig(joint_limits=False, mjx_contacts=2, mjx_collider="surface")
+# stance trial, two contacts per foot with the triangle ("surface") collider keep MJX close to
+# MuJoCo C over the 280-trial parity sample, and MJX's tree sums and hinge quaternions as gathers
+# leave a GPU's deterministic build no scatter to serialise (same agreement with C over the paper
+# sweep, the same shards on every run and GPU measured).
+STANCE_PHYSICS = sim.SimConfig(joint_limits=False, mjx_contacts=2, mjx_collider="surface", mjx_gathers=True)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
