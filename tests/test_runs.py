@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -105,12 +106,48 @@ def test_lock_is_held_for_the_whole_stage_and_released_on_errors(tmp_path):
     assert not runs.RunLock.holds(out) and (out / runs.LOCK_NAME).read_text() == ""
 
 
+def test_config_differences_name_each_changed_absent_or_new_field():
+    old = {"trial": {"sim": {"mjx_gathers": False, "dt": 0.002}, "seed": 1}, "gone": [1, 2]}
+    new = {"trial": {"sim": {"mjx_gathers": True, "dt": 0.002}, "seed": 1}, "added": "x"}
+    assert runs.config_differences(old, new) == [
+        "added: absent in the folder, 'x' now", "gone: [1, 2] in the folder, absent now",
+        "trial.sim.mjx_gathers: False in the folder, True now"]
+    assert runs.config_differences(old, old) == []
+    many_old, many_new = {str(i): i for i in range(9)}, {str(i): -i - 1 for i in range(9)}
+    listed = runs.config_differences(many_old, many_new, limit=3)
+    assert listed[:3] == ["0: 0 in the folder, -1 now", "1: 1 in the folder, -2 now", "2: 2 in the folder, -3 now"]
+    assert listed[3] == "6 more"
+
+
+def test_a_sweep_folder_of_another_trial_physics_names_the_setting(tmp_path):
+    from foothold import collect
+
+    stage = runs.locked_stage(runs.prepare_run)
+    config = collect.preset("quick")
+    out = stage(tmp_path / "run", config, kind="sweep")
+    changed = dataclasses.replace(config, trial=config.trial.with_overrides(mjx_gathers=False))
+    with pytest.raises(runs.RunError, match=r"differs in trial\.sim\.mjx_gathers: True in the folder, False now"):
+        stage(out, changed, kind="sweep", resume=True)
+
+
+def test_a_group_member_of_another_config_names_the_difference(tmp_path):
+    out = tmp_path / "run"
+
+    def body():
+        runs.prepare_run(out, {"a": 1, "b": 2}, kind="sweep", group="token")
+        with pytest.raises(runs.RunError, match=r"differs in a: 1 in the folder, 3 now\).*same command"):
+            runs.join_run(out, {"a": 3, "b": 2}, kind="sweep", group="token")
+
+    runs.locked_stage(body)()
+    assert not runs.RunLock.holds(out)
+
+
 def test_a_refused_rerun_leaves_every_file_byte_identical(tmp_path):
     out = tmp_path / "run"
     stage = runs.locked_stage(runs.prepare_run)
     stage(out, {"a": 1}, kind="sweep")
     before = folder_bytes(out)
-    with pytest.raises(runs.RunError, match="another config"):
+    with pytest.raises(runs.RunError, match=r"another config .*differs in a: 1 in the folder, 2 now"):
         stage(out, {"a": 2}, kind="sweep")
     with pytest.raises(runs.RunError, match="--resume"):
         stage(out, {"a": 1}, kind="sweep", refuse_rerun=True)

@@ -438,9 +438,11 @@ def join_run(out: str | os.PathLike, config: Any, *, kind: str, group: str) -> P
     try:
         cfg = _read_json(out / "config.json")
         if cfg.get("config_hash") != config_hash(config) or cfg.get("kind") != kind:
+            differs = config_differences(cfg.get("config"), to_jsonable(config)) if cfg.get("kind") == kind else []
             raise RunError(f"{out} holds a {cfg.get('kind')!r} run of config {cfg.get('config_hash')}, this "
-                           f"process has a {kind!r} run of {config_hash(config)}; start every process of a "
-                           f"group with the same command")
+                           f"process has a {kind!r} run of {config_hash(config)}"
+                           + (f" (differs in {'; '.join(differs)})" if differs else "")
+                           + "; start every process of a group with the same command")
     except BaseException:
         _release_now(lock)
         raise
@@ -496,12 +498,36 @@ def _check_rerun(out: Path, cfg: dict[str, Any], *, kind: str, resume: bool, ref
         return
     old = _read_json(cfg_path)
     if old.get("config_hash") != cfg["config_hash"] or old.get("kind") != kind:
+        differs = config_differences(old.get("config"), cfg["config"]) if old.get("kind") == kind else []
         raise RunError(
             f"{out} already holds a {old.get('kind')!r} run with another config "
-            f"(hash {old.get('config_hash')} != {cfg['config_hash']}); choose a new --out"
+            f"(hash {old.get('config_hash')} != {cfg['config_hash']}"
+            + (f"; differs in {'; '.join(differs)}" if differs else "") + "); choose a new --out or the folder's settings"
         )
     if not resume and refuse_rerun:
         raise RunError(f"{out} already holds this sweep; pass --resume to continue it")
+
+
+def config_differences(old: Any, new: Any, *, limit: int = 6) -> list[str]:
+    """Where two JSON configs differ, as ``"trial.sim.mjx_gathers: False in the folder, True
+    now"`` lines (at most ``limit``, then a count of the rest): what a refused rerun names."""
+    found: list[str] = []
+
+    def walk(a: Any, b: Any, path: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for key in sorted(set(a) | set(b), key=str):
+                sub = f"{path}.{key}" if path else str(key)
+                if key not in a:
+                    found.append(f"{sub}: absent in the folder, {b[key]!r} now")
+                elif key not in b:
+                    found.append(f"{sub}: {a[key]!r} in the folder, absent now")
+                else:
+                    walk(a[key], b[key], sub)
+        elif a != b:
+            found.append(f"{path or 'config'}: {a!r} in the folder, {b!r} now")
+
+    walk(old, new, "")
+    return found[:limit] + ([f"{len(found) - limit} more"] if len(found) > limit else [])
 
 
 def _release_now(lock: RunLock) -> None:
