@@ -117,6 +117,8 @@ def test_config_differences_name_each_changed_absent_or_new_field():
     listed = runs.config_differences(many_old, many_new, limit=3)
     assert listed[:3] == ["0: 0 in the folder, -1 now", "1: 1 in the folder, -2 now", "2: 2 in the folder, -3 now"]
     assert listed[3] == "6 more"
+    (line,) = runs.config_differences({"xs": list(range(1000))}, {"xs": list(range(999))})
+    assert line.startswith("xs: [0, 1, 2") and len(line) < 160  # a long value is cut
 
 
 def test_a_sweep_folder_of_another_trial_physics_names_the_setting(tmp_path):

@@ -513,18 +513,22 @@ def config_differences(old: Any, new: Any, *, limit: int = 6) -> list[str]:
     now"`` lines (at most ``limit``, then a count of the rest): what a refused rerun names."""
     found: list[str] = []
 
+    def short(value: Any) -> str:  # a long list or string is cut, not spelled out
+        text = repr(value)
+        return text if len(text) <= 60 else text[:57] + "..."
+
     def walk(a: Any, b: Any, path: str) -> None:
         if isinstance(a, dict) and isinstance(b, dict):
             for key in sorted(set(a) | set(b), key=str):
                 sub = f"{path}.{key}" if path else str(key)
                 if key not in a:
-                    found.append(f"{sub}: absent in the folder, {b[key]!r} now")
+                    found.append(f"{sub}: absent in the folder, {short(b[key])} now")
                 elif key not in b:
-                    found.append(f"{sub}: {a[key]!r} in the folder, absent now")
+                    found.append(f"{sub}: {short(a[key])} in the folder, absent now")
                 else:
                     walk(a[key], b[key], sub)
         elif a != b:
-            found.append(f"{path or 'config'}: {a!r} in the folder, {b!r} now")
+            found.append(f"{path or 'config'}: {short(a)} in the folder, {short(b)} now")
 
     walk(old, new, "")
     return found[:limit] + ([f"{len(found) - limit} more"] if len(found) > limit else [])
