@@ -424,8 +424,12 @@ def finish_trials(pending: PendingTrials) -> TrialResult:
     """Waits for the physics of :func:`start_trials` and turns its recording into results."""
     batch, config, plan = pending.batch, pending.config, pending.plan
     n = batch.heights.shape[0]
-    rec = pending.recording.result()
     in_a = np.isin(np.arange(6), robot.TRIPODS[0])[None, :, None]
+    # The features come from the batch alone: on the host while the devices run the physics
+    unit = np.concatenate([batch.direction, np.zeros((n, 1))], axis=1)
+    f_dir = np.where(in_a, unit[:, None, :], -unit[:, None, :])  # f's direction even when s = 0
+    k1234, terrain_k123 = foothold_features(batch.heights, batch.footholds, f_dir)
+    rec = pending.recording.result()
 
     def loaded_phase(marked):  # (B, M, 6, ...) at the marks -> (start, end) of each foot's phase
         a = in_a.reshape((1, 6) + (1,) * (marked.ndim - 3))
@@ -458,9 +462,6 @@ def finish_trials(pending: PendingTrials) -> TrialResult:
     status[(dropped | tipped) & finite] = STATUS["fell"]
     status[~finite] = STATUS["nonfinite"]
 
-    unit = np.concatenate([batch.direction, np.zeros((n, 1))], axis=1)
-    f_dir = np.where(in_a, unit[:, None, :], -unit[:, None, :])  # f's direction even when s = 0
-    k1234, terrain_k123 = foothold_features(batch.heights, batch.footholds, f_dir)
     rc = world_xy_to_rc(batch.footholds)
     cell_height = batch.heights[np.arange(n)[:, None], rc[..., 0], rc[..., 1]].astype(np.float64)
     return TrialResult(p_start=p_start, p_end=p_end, f=plan.f, sliding=sliding, sliding_path=sliding_path,
