@@ -278,8 +278,9 @@ def test_mjx_sweep_is_deterministic_and_close_to_c(clean_tiny, tmp_path):
 
 def test_mjx_sweep_builds_its_program_ahead_and_plans_while_the_devices_run(tmp_path, monkeypatch):
     """MJX-JAX sweep: the program is built (once) in the MJX thread, asked for before the first
-    shard is planned; each rollout runs in that thread, and the host plans shard k + 1 before
-    shard k is done, not after it. The shards have the bytes of a sweep whose program is built on the first
+    shard is planned; the host plans once it is traced and lowered, while XLA compiles it; each
+    rollout runs in that thread, and the host plans shard k + 1 before shard k is done, not
+    after it. The shards have the bytes of a sweep whose program is built on the first
     rollout."""
     import threading
     import time
@@ -287,11 +288,12 @@ def test_mjx_sweep_builds_its_program_ahead_and_plans_while_the_devices_run(tmp_
     config = dataclasses.replace(TINY, trial=dataclasses.replace(TINY.trial, backend="mjx"))
     events = []
     note = lambda *e: events.append((time.perf_counter(), threading.current_thread().name, *e))  # noqa: E731
-    build, plan, prepare = sim._mjx_runner, trials.plan_trials, trials.prepare_trials
+    build, plan, prepare, settle = sim._mjx_runner, trials.plan_trials, trials.prepare_trials, sim._settle
 
     def traced_build(*args, **kwargs):
         note("build")
         runner = build(*args, **kwargs)
+        note("built")
 
         def run(*inputs):
             note("run start")
@@ -305,10 +307,13 @@ def test_mjx_sweep_builds_its_program_ahead_and_plans_while_the_devices_run(tmp_
     monkeypatch.setattr(sim, "_mjx_runner", traced_build)
     monkeypatch.setattr(trials, "plan_trials", lambda *a, **k: (note("plan"), plan(*a, **k))[1])
     monkeypatch.setattr(trials, "prepare_trials", lambda *a, **k: (note("prepare"), prepare(*a, **k))[1])
+    monkeypatch.setattr(sim, "_settle", lambda *a: (note("settle"), settle(*a))[1])
     monkeypatch.setattr(sim, "_RUNNERS", {})
     ahead = collect.collect_primitives(config, tmp_path / "ahead", progress=False, figures=False)
     kinds = [e[2] for e in events]
-    assert kinds.index("prepare") < kinds.index("plan")
+    # lowered (the first settle) before the first plan, which comes while XLA compiles
+    assert kinds.index("prepare") < kinds.index("build") < kinds.index("settle") < kinds.index("plan")
+    assert kinds.index("plan") < kinds.index("built")
     assert {name for _, name, kind in events if kind in ("build", "run start")} == {"foothold-mjx_0"}
     assert kinds.count("run start") == config.n_shards
     runs_at = [t for t, _, kind in events if kind in ("run start", "run end")]

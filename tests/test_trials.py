@@ -283,3 +283,23 @@ def test_prepare_trials_builds_nothing_for_mujoco_c():
     mjx = trials.TrialConfig(backend="mjx")
     with pytest.raises(ValueError, match="fall outside the 950 steps"):  # before anything is built
         sim.prepare_mjx(trials.world_model(mjx), 4, 950, (0, 950), mjx.sim)
+
+
+def test_waiting_for_the_trace_raises_a_build_that_failed_before_it(monkeypatch):
+    """``ProgramBuild.wait_traced`` (what ``collect`` waits on before planning) returns the
+    build's error when the build fails before its trace is lowered, instead of waiting for
+    ever; and a program already in memory counts as traced."""
+    def broken(*args, **kwargs):
+        raise sim.BackendError("no program today")
+
+    monkeypatch.setattr(sim, "_mjx_runner", broken)
+    config = trials.TrialConfig(backend="mjx")
+    build = trials.prepare_trials(4, config)
+    with pytest.raises(sim.BackendError, match="no program today"):
+        build.wait_traced()
+    assert build.built.exception() is build.traced.exception()
+
+    monkeypatch.setattr(sim, "_mjx_runner", lambda *args, **kwargs: "in memory")  # never settles it
+    build = trials.prepare_trials(4, config)
+    build.wait_traced()
+    assert build.built.result() == "in memory"

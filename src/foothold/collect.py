@@ -389,8 +389,10 @@ def collect_primitives(
 
     from tqdm.auto import tqdm
 
-    if todo and run_batch is None:  # MJX-JAX: the program builds while the host plans the first shard
-        trials.prepare_trials(config.shard_trials, config.trial)
+    if todo and run_batch is None:  # MJX-JAX: the program compiles while the host plans the first shards
+        build = trials.prepare_trials(config.shard_trials, config.trial)
+        if build is not None:  # the trace is Python: planning beside it slowed it (physics.md §6)
+            build.wait_traced()
     if todo and figures and group.process_id == 0:
         _import_in_background("foothold.plots")  # matplotlib's import, off the end of the sweep
     start = _starter(run_batch)

@@ -27,6 +27,7 @@ convention) and the trunk pose after it, identically in both engines.
 from __future__ import annotations
 
 import contextlib
+import concurrent.futures as _futures
 import contextvars
 import dataclasses
 import functools
@@ -548,14 +549,31 @@ def _mjx_chunk(n_world: int, collider: str, mesh) -> int:
     return devices.device_batch(n_world, mesh.size, jax.default_backend(), MJX_CPU_CHUNK[collider]) * mesh.size
 
 
+class ProgramBuild(NamedTuple):
+    """What :func:`prepare_mjx` started: ``built``, the ``Future`` of the whole build, and
+    ``traced``, a ``Future`` done once the program is traced and lowered (or the build
+    failed, with its error), i.e. when only XLA's compile, which leaves Python's lock free, is
+    left."""
+
+    built: _futures.Future
+    traced: _futures.Future
+
+    def wait_traced(self) -> None:
+        """Waits until the program is traced and lowered, raising the build's error if it
+        failed first (and a Ctrl-C, as :func:`interrupts.wait` does)."""
+        interrupts.wait([self.traced])
+
+
 def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[int, ...], config: SimConfig,
-                backend: str = "mjx"):
+                backend: str = "mjx") -> ProgramBuild:
     """Starts building the MJX program that :func:`simulate_async` will run for batches of
     ``n_world`` worlds of ``n_steps`` (tracing, compiling or loading it from the persistent
     cache) in the MJX thread, and returns at once: the caller prepares its first batch
     meanwhile, and that batch's rollout, queued behind, starts once the program is ready.
-    Returns the ``Future`` of the build (its errors also surface in the first rollout's
-    ``result``)."""
+    Returns the :class:`ProgramBuild` (its errors also surface in the first rollout's
+    ``result``). The trace is Python and holds Python's lock: a caller whose planning is
+    Python too may wait for ``traced`` first and plan beside the compile only (``collect``
+    does; physics.md §6)."""
     from foothold import devices
 
     backend = resolve_backend(backend)
@@ -565,8 +583,23 @@ def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[
     marks = _checked_marks(marks, n_steps)
     mesh = devices.batch_mesh()
     chunk = _mjx_chunk(n_world, config.mjx_collider, mesh)
-    return _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, _mjx_impl(backend),
-                                config.mjx_contacts, config.mjx_collider, mesh, gathers=config.mjx_gathers)
+    traced = _futures.Future()
+    built = _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, _mjx_impl(backend),
+                                 config.mjx_contacts, config.mjx_collider, mesh, gathers=config.mjx_gathers,
+                                 traced=traced)
+    built.add_done_callback(lambda done: _settle(traced, done.exception()))  # in memory already, or failed
+    return ProgramBuild(built, traced)
+
+
+def _settle(future: _futures.Future, error: BaseException | None = None) -> None:
+    """Marks ``future`` done (with ``error`` if any) unless it already is."""
+    try:
+        if error is None:
+            future.set_result(None)
+        else:
+            future.set_exception(error)
+    except _futures.InvalidStateError:  # done before: the first word stands
+        pass
 
 
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
@@ -627,12 +660,13 @@ _RUNNERS: dict = {}
 
 
 def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
-                collider: str = "prisms", mesh=None, *, gathers: bool = False):
+                collider: str = "prisms", mesh=None, *, gathers: bool = False, traced: _futures.Future | None = None):
     """Batched rollout for one (model, shape, collider, mesh) signature, traced and compiled
     once per process ahead of its first call (``jit(...).lower(...).compile()``, so that
     :func:`prepare_mjx` can build it before any input exists); its inputs and outputs are split
     over ``mesh`` along the batch axis. With the persistent compilation cache on, the traced
-    program is kept beside it (:func:`_kept_program`), so a later process skips the tracing."""
+    program is kept beside it (:func:`_kept_program`), so a later process skips the tracing.
+    ``traced`` is marked done once the program is lowered, before XLA compiles it."""
     from foothold import devices
 
     mesh = devices.batch_mesh() if mesh is None else mesh
@@ -655,7 +689,10 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     program = _kept_program(
         lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, gathers), specs,
         ("rollout", n_steps, marks, batch, impl, contacts, collider, gathers), model, mesh)
-    compiled = program.lower(*specs).compile()
+    lowered = program.lower(*specs)
+    if traced is not None:
+        _settle(traced)
+    compiled = lowered.compile()
 
     def run(*inputs) -> Recording:
         return Recording(*compiled(*inputs))

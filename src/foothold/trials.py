@@ -389,8 +389,9 @@ class PendingTrials(NamedTuple):
 
 def prepare_trials(n_world: int, config: TrialConfig = TrialConfig()):
     """Starts building the MJX program for batches of ``n_world`` trials in the background
-    (``sim.prepare_mjx``), so its tracing and compile overlap the caller's planning of the first
-    batch; returns its ``Future``, or None for MuJoCo C, which needs no program."""
+    (``sim.prepare_mjx``), so its compile (and, unless the caller waits for the trace, its
+    tracing) overlaps the caller's planning of the first batch; returns its
+    ``sim.ProgramBuild``, or None for MuJoCo C, which needs no program."""
     if sim.resolve_backend(config.backend) == "c":
         return None
     _, n_steps = _phase_starts(config)
