@@ -303,3 +303,15 @@ def test_waiting_for_the_trace_raises_a_build_that_failed_before_it(monkeypatch)
     build = trials.prepare_trials(4, config)
     build.wait_traced()
     assert build.built.result() == "in memory"
+
+    import threading  # a build dropped before it started (an interrupted sweep) does not leave it waiting
+
+    gate = threading.Event()
+    sim._mjx_thread().submit(gate.wait)  # holds the MJX thread so the build stays queued
+    build = trials.prepare_trials(4, config)
+    sim.cancel_pending_mjx()
+    gate.set()
+    assert build.traced.done()  # else the wait below would never end
+    with pytest.raises(Exception) as error:
+        build.wait_traced()
+    assert build.built.cancelled() and type(error.value).__name__ == "CancelledError"

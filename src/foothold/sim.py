@@ -587,7 +587,8 @@ def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[
     built = _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, _mjx_impl(backend),
                                  config.mjx_contacts, config.mjx_collider, mesh, gathers=config.mjx_gathers,
                                  traced=traced)
-    built.add_done_callback(lambda done: _settle(traced, done.exception()))  # in memory already, or failed
+    built.add_done_callback(  # in memory already, failed or dropped (cancel_pending_mjx)
+        lambda done: _settle(traced, _futures.CancelledError() if done.cancelled() else done.exception()))
     return ProgramBuild(built, traced)
 
 
@@ -660,7 +661,8 @@ _RUNNERS: dict = {}
 
 
 def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
-                collider: str = "prisms", mesh=None, *, gathers: bool = False, traced: _futures.Future | None = None):
+                collider: str = "prisms", mesh=None, *, gathers: bool = False,
+                traced: _futures.Future | None = None):
     """Batched rollout for one (model, shape, collider, mesh) signature, traced and compiled
     once per process ahead of its first call (``jit(...).lower(...).compile()``, so that
     :func:`prepare_mjx` can build it before any input exists); its inputs and outputs are split
