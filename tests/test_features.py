@@ -230,6 +230,19 @@ def test_movement_length_bounds_are_exact(f, accepted):
         assert "length 10 m" not in str(info.value)  # a length past 10 is not printed as 10
 
 
+def test_a_movement_longer_than_float64_is_refused_by_name_without_a_warning():
+    """A length past float64's range (each component finite) is refused like any other length
+    past 10 m, and numpy's overflow warning does not leak to the user."""
+    import warnings
+
+    from foothold import features
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(FeatureError, match="has length inf m; a foot movement must be"):
+            features.check_f((1.5e308, 1.5e308, 0.0))
+
+
 def test_cell_features_bad_cells(rough):
     with pytest.raises(FeatureError, match="off the"):
         cell_features(rough, CELL, np.array([[0, 31]]), np.array([[1.0, 0, 0]]))

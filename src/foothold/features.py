@@ -190,11 +190,13 @@ F_NORM_RANGE = (1e-6, 10.0)  # m: a foot movement K3 can take a direction from, 
 
 
 def _lengths(arr: np.ndarray, bounds: tuple[float, ...]) -> np.ndarray:
-    """|v| of each 3-vector of ``arr`` (float64), without overflow or underflow, and correctly
-    rounded where it lies within a few ulps of one of ``bounds``: there the scaled norm's last
-    bit decides acceptance, so those few lengths are taken again with ``math.hypot``."""
-    scale = np.abs(arr).max(axis=-1)  # |f| = scale * |f / scale|: no overflow, no underflow
-    norm = scale * np.linalg.norm(arr / np.where(scale > 0, scale, 1.0)[..., None], axis=-1)
+    """|v| of each 3-vector of ``arr`` (float64), without underflow, inf only where the length
+    itself is past float64's range (out of every bound, silently), and correctly rounded where
+    it lies within a few ulps of one of ``bounds``: there the scaled norm's last bit decides
+    acceptance, so those few lengths are taken again with ``math.hypot``."""
+    scale = np.abs(arr).max(axis=-1)  # |f| = scale * |f / scale|: no overflow, no underflow inside
+    with np.errstate(over="ignore"):  # |f| > 1.8e308 m: inf, which the caller refuses by name
+        norm = scale * np.linalg.norm(arr / np.where(scale > 0, scale, 1.0)[..., None], axis=-1)
     flat, vectors = np.array(norm, np.float64).reshape(-1), arr.reshape(-1, 3)
     near = np.zeros(flat.shape, bool)
     for bound in bounds:
