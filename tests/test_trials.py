@@ -304,6 +304,7 @@ def test_waiting_for_the_trace_raises_a_build_that_failed_before_it(monkeypatch)
     build.wait_traced()
     assert build.built.result() == "in memory"
 
+    import concurrent.futures
     import threading  # a build dropped before it started (an interrupted sweep) does not leave it waiting
 
     gate = threading.Event()
@@ -312,6 +313,6 @@ def test_waiting_for_the_trace_raises_a_build_that_failed_before_it(monkeypatch)
     sim.cancel_pending_mjx()
     gate.set()
     assert build.traced.done()  # else the wait below would never end
-    with pytest.raises(Exception) as error:
+    with pytest.raises(concurrent.futures.CancelledError):
         build.wait_traced()
-    assert build.built.cancelled() and type(error.value).__name__ == "CancelledError"
+    assert build.built.cancelled()

@@ -502,7 +502,8 @@ def _check_rerun(out: Path, cfg: dict[str, Any], *, kind: str, resume: bool, ref
         raise RunError(
             f"{out} already holds a {old.get('kind')!r} run with another config "
             f"(hash {old.get('config_hash')} != {cfg['config_hash']}"
-            + (f"; differs in {'; '.join(differs)}" if differs else "") + "); choose a new --out or the folder's settings"
+            + (f"; differs in {'; '.join(differs)}" if differs else "")
+            + "); choose a new --out or the folder's settings"
         )
     if not resume and refuse_rerun:
         raise RunError(f"{out} already holds this sweep; pass --resume to continue it")
