@@ -136,7 +136,7 @@ def _mjx_program(model, meta, batch, config, scorers, impl, mesh):
 def _build_mjx_program(model, meta, config, scorers, impl, mesh):
     from mujoco import mjx
 
-    from foothold import mjx_collision, mjx_gathers
+    from foothold import mjx_collision, mjx_gathers, mjx_tree
 
     cs, ticks, dt = config.gait.control_steps, config.ticks_per_step, config.dt
     hot = copy.copy(model)
@@ -197,7 +197,8 @@ def _build_mjx_program(model, meta, config, scorers, impl, mesh):
     batched = jax.vmap(one, in_axes=(in_axes, 0, 0, 0, 0, 0, 0))
 
     def go(hfield_data, *args):
-        with scope(), mjx_gathers.use(config.sim.mjx_gathers and impl == "jax"):  # MJX reads these while tracing
+        tree = hot if config.sim.mjx_tree and impl == "jax" else None
+        with scope(), mjx_gathers.use(config.sim.mjx_gathers and impl == "jax"), mjx_tree.use(tree):  # read while tracing
             return batched(mx.replace(hfield_data=hfield_data), *args)
 
     return devices.batch_map(go, mesh)
