@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jp
@@ -64,7 +65,7 @@ def ancestors(parent) -> list[list[int]]:
     for k in range(len(parent)):
         chain, i = [], parent[k]
         while i >= 0:
-            if i >= k or len(chain) > len(parent):
+            if i >= k:
                 raise TreeModelError(f"dof {k} has parent {parent[k]}: a dof's parent must come before it")
             chain.append(i)
             i = parent[i]
@@ -72,36 +73,151 @@ def ancestors(parent) -> list[list[int]]:
     return out
 
 
-def factor(a, tree: list[list[int]]):
+class Tree(NamedTuple):
+    """A dof tree as a trunk and chains: dofs ``0 .. trunk - 1`` are a chain from the one root
+    (each the parent of the next) that ends at the first dof with more than one child, and
+    every other dof lies on a chain (each dof one child at most) hung from a trunk dof.
+    ``groups`` holds the chains by length, each an array of shape (chains, length) of dof
+    indices from the trunk outwards. ``parent`` is ``dof_parentid``."""
+
+    parent: tuple[int, ...]
+    trunk: int
+    groups: tuple[np.ndarray, ...]
+
+    @property
+    def nv(self) -> int:
+        return len(self.parent)
+
+
+def tree_of(parent) -> Tree:
+    """The :class:`Tree` of ``dof_parentid``; :class:`TreeModelError` for a forest or a tree
+    whose branches branch again."""
+    parent = tuple(int(p) for p in parent)
+    nv = len(parent)
+    ancestors(parent)  # parents before children
+    roots = [k for k in range(nv) if parent[k] < 0]
+    if roots != [0][:nv]:
+        raise TreeModelError(f"the dofs form {len(roots)} trees (roots {roots}); mjx_tree needs one")
+    children = [[] for _ in range(nv)]
+    for k in range(1, nv):
+        children[parent[k]].append(k)
+    trunk = 1 if nv else 0
+    while trunk < nv and children[trunk - 1] == [trunk]:
+        trunk += 1
+    chains = []
+    for j in range(trunk):
+        for c in children[j]:
+            if c < trunk:
+                continue
+            chain = [c]
+            while children[chain[-1]]:
+                if len(children[chain[-1]]) > 1:
+                    raise TreeModelError(f"dof {chain[-1]} has {len(children[chain[-1]])} children on a branch: "
+                                         "mjx_tree needs the branches of the trunk to be chains")
+                chain.append(children[chain[-1]][0])
+            chains.append(chain)
+    lengths = sorted({len(c) for c in chains})
+    groups = tuple(np.array([c for c in chains if len(c) == n], np.int32) for n in lengths)
+    return Tree(parent, trunk, groups)
+
+
+def _eliminate(a, first: int):
+    """Rows ``a.shape[-1] - 1`` down to ``first`` of the dense ``(..., p, p)`` matrix ``a``
+    eliminated into the rows before them (``mj_factorM`` where every earlier dof is an
+    ancestor): each row's ``L`` below the diagonal, its ``D`` on it, the earlier rows' lower
+    triangle updated. The upper triangle is left stale."""
+    p = a.shape[-1]
+    cols = np.arange(p)
+    for k in reversed(range(first, p)):
+        d = a[..., k, k]
+        l = a[..., k, :] * (cols < k) / d[..., None]
+        a = a - d[..., None, None] * l[..., :, None] * l[..., None, :]
+        a = jp.where((cols == k)[:, None] & (cols < k)[None, :], l[..., None, :], a)
+    return a
+
+
+def _local(tree: Tree, group: np.ndarray) -> np.ndarray:
+    """(chains, trunk + length) dof indices of each chain's local matrix: the trunk, then the chain."""
+    return np.concatenate([np.broadcast_to(np.arange(tree.trunk), (len(group), tree.trunk)), group], axis=1)
+
+
+def factor(a, tree: Tree):
     """The tree-sparse ``L D Lᵀ`` factor of the symmetric positive definite ``(nv, nv)`` matrix
     ``a`` whose pattern is the tree's (``a[k, i]`` zero unless one is an ancestor of the other),
     as MuJoCo's ``mj_factorM`` computes it, in an ``(nv, nv)`` array: ``D`` on the diagonal,
-    ``L[k, i]`` below it at the ancestors, zeros elsewhere. Reads the lower triangle."""
-    nv = len(tree)
-    e = {(k, i): a[k, i] for k in range(nv) for i in [k] + tree[k]}
-    for k in reversed(range(nv)):
-        for i in tree[k]:
-            tmp = e[k, i] / e[k, k]
-            for j in [i] + tree[i]:
-                e[i, j] = e[i, j] - tmp * e[k, j]
-            e[k, i] = tmp
-    zero = jp.zeros((), a.dtype)
-    return jp.stack([jp.stack([e.get((k, i), zero) for i in range(nv)]) for k in range(nv)])
+    ``L[k, i]`` below it at the ancestors, zeros elsewhere. Reads the lower triangle.
+
+    Each chain is eliminated into a local matrix of the trunk and the chain (vectorised over
+    the chains of a length), their updates of the trunk are summed, and the trunk is
+    eliminated last: in exact arithmetic ``mj_factorM``'s numbers, with the updates of the
+    trunk summed in another order."""
+    t, nv = tree.trunk, tree.nv
+    trunk = a[:t, :t]
+    sources, pieces, offset = [], [], 0
+    for group in tree.groups:
+        idx = _local(tree, group)
+        p = idx.shape[1]
+        outside = ~((np.arange(p) < t)[:, None] & (np.arange(p) < t)[None, :])  # the trunk block starts at 0
+        local = _eliminate(a[idx[:, :, None], idx[:, None, :]] * outside, t)
+        trunk = trunk + jp.sum(local[:, :t, :t], axis=0)
+        pieces.append(local.reshape(-1))
+        sources.append((group, idx, p, offset))
+        offset += local.size
+    trunk = _eliminate(trunk, 0)
+    flat = jp.concatenate([trunk.reshape(-1)] + pieces + [jp.zeros(1, a.dtype)])
+    table = np.full((nv, nv), flat.shape[0] - 1, np.int32)  # zeros outside the pattern
+    base = t * t
+    for k in range(t):
+        table[k, :k + 1] = k * t + np.arange(k + 1)
+    for group, idx, p, offset in sources:
+        for g, chain in enumerate(group):
+            for r, k in enumerate(chain):
+                row = base + offset + (g * p + t + r) * p
+                table[k, idx[g, :t + r + 1]] = row + np.arange(t + r + 1)
+    for k, anc in enumerate(ancestors(tree.parent)):  # only the pattern: a zero L elsewhere
+        keep = np.zeros(nv, bool)
+        keep[[k] + anc] = True
+        table[k, ~keep] = flat.shape[0] - 1
+    return flat[table]
 
 
-def solve(f, b, tree: list[list[int]]):
+def solve(f, b, tree: Tree):
     """``x`` with ``a x = b`` for ``f = factor(a, tree)``, as MuJoCo's ``mj_solveLD``; ``b`` is
     ``(nv,)`` or ``(nv, n)``."""
-    nv = len(tree)
-    x = [b[k] for k in range(nv)]
-    for k in reversed(range(nv)):  # x <- inv(Lᵀ) x, each dof into its ancestors
-        for i in tree[k]:
-            x[i] = x[i] - f[k, i] * x[k]
-    x = [x[k] / f[k, k] for k in range(nv)]
-    for k in range(nv):  # x <- inv(L) x, from the root down
-        for i in tree[k]:
-            x[k] = x[k] - f[k, i] * x[i]
-    return jp.stack(x)
+    if b.ndim == 2:
+        return jax.vmap(lambda col: solve(f, col, tree), in_axes=1, out_axes=1)(b)
+    t = tree.trunk
+    lower = np.tril(np.ones((t, t), bool), -1)
+    trunk_l = f[:t, :t] * lower
+    x_trunk = b[:t]
+    chains = []
+    for group in tree.groups:  # x <- inv(Lᵀ) x over the chains, from their tips
+        idx = _local(tree, group)
+        p = idx.shape[1]
+        cols = np.arange(p)
+        l = f[idx[:, :, None], idx[:, None, :]] * np.tril(np.ones((p, p), bool), -1)
+        x = b[idx] * (cols >= t)
+        for k in reversed(range(t, p)):
+            x = x - l[:, k, :] * x[:, k:k + 1]
+        x_trunk = x_trunk + jp.sum(x[:, :t], axis=0)
+        chains.append((idx, l, x[:, t:]))
+    cols = np.arange(t)
+    for k in reversed(range(t)):  # ... and the trunk
+        x_trunk = x_trunk - trunk_l[k] * x_trunk[k]
+    diag = jp.diagonal(f)
+    x_trunk = x_trunk / diag[:t]
+    for k in range(t):  # x <- inv(L) x from the root
+        x_trunk = jp.where(cols == k, x_trunk - jp.sum(trunk_l[k] * x_trunk), x_trunk)
+    parts = [x_trunk]
+    for idx, l, x_chain in chains:
+        p = idx.shape[1]
+        cols = np.arange(p)
+        x = jp.concatenate([jp.broadcast_to(x_trunk, (len(idx), t)), x_chain / diag[idx[:, t:]]], axis=1)
+        for k in range(t, p):
+            x = jp.where(cols == k, x - jp.sum(l[:, k, :] * x, axis=1, keepdims=True), x)
+        parts.append(x[:, t:].reshape(-1))
+    order = np.concatenate([np.arange(t)] + [idx[:, t:].reshape(-1) for idx, _, _ in chains])
+    return jp.concatenate(parts)[np.argsort(order)]
 
 
 def check_model(model: mujoco.MjModel) -> None:
@@ -109,7 +225,7 @@ def check_model(model: mujoco.MjModel) -> None:
     one branch of its dof tree: no equality constraints, tendons or flexes, and each geom pair
     that may collide (by ``contype`` / ``conaffinity`` or an explicit pair) has a body welded to
     the world or two bodies on one chain. Joint limits and dof friction are rows of one dof."""
-    ancestors(model.dof_parentid)
+    tree_of(model.dof_parentid)
     for what, n in (("equality constraints", model.neq), ("tendons", model.ntendon), ("flexes", model.nflex)):
         if n:
             raise TreeModelError(f"the model has {n} {what}, which may couple branches of its tree: "
@@ -166,10 +282,10 @@ def check_mjx() -> None:
 
 
 _LOCK = threading.RLock()  # one patching block at a time: the patched names are module globals
-_ACTIVE: list[tuple[int, int, list]] = []  # (thread, nv, tree) of the block in force
+_ACTIVE: list[tuple[int, int, Tree]] = []  # (thread, nv, tree) of the block in force
 
 
-def _in_force(a) -> list | None:
+def _in_force(a) -> Tree | None:
     if not _ACTIVE:
         return None
     thread, nv, tree = _ACTIVE[-1]
@@ -231,7 +347,7 @@ def use(model: mujoco.MjModel | None):
         return
     check_mjx()
     check_model(model)
-    tree = ancestors(model.dof_parentid)
+    tree = tree_of(model.dof_parentid)
     with _LOCK:
         before = [module.jax for module in _MODULES]
         for module in _MODULES:
