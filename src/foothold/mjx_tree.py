@@ -76,7 +76,7 @@ def ancestors(parent) -> list[list[int]]:
 class Tree(NamedTuple):
     """A dof tree as a trunk and chains: dofs ``0 .. trunk - 1`` are a chain from the one root
     (each the parent of the next) that ends at the first dof with more than one child, and
-    every other dof lies on a chain (each dof one child at most) hung from a trunk dof.
+    every other dof lies on a chain (each dof one child at most) hung from that last dof.
     ``groups`` holds the chains by length, each an array of shape (chains, length) of dof
     indices from the trunk outwards. ``parent`` is ``dof_parentid``."""
 

@@ -1,0 +1,147 @@
+"""MJX's dense factorisations as MuJoCo's tree-sparse LDLᵀ (foothold.mjx_tree)."""
+
+import threading
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from mujoco.mjx._src import smooth, solver
+
+from foothold import mjx_collision, mjx_tree, trials
+
+
+def _stance_model():
+    return trials.world_model(trials.TrialConfig(backend="mjx"))
+
+
+def _tree_spd(parent, rng, terms=80):
+    """A random symmetric positive definite matrix with the tree's pattern."""
+    anc = mjx_tree.ancestors(parent)
+    nv = len(parent)
+    a = np.eye(nv) * 0.1
+    for _ in range(terms):
+        k = rng.integers(nv)
+        v = np.zeros(nv)
+        v[[k] + anc[k]] = rng.normal(size=len(anc[k]) + 1)
+        a += np.outer(v, v)
+    return a
+
+
+def _mj_factor(a, parent):
+    """mj_factorM in float64, entry by entry: D on the diagonal, L at the ancestors."""
+    anc = mjx_tree.ancestors(parent)
+    m = a.copy()
+    for k in reversed(range(len(parent))):
+        for i in anc[k]:
+            tmp = m[k, i] / m[k, k]
+            for j in [i] + anc[i]:
+                m[i, j] -= tmp * m[k, j]
+            m[k, i] = tmp
+    out = np.zeros_like(m)
+    for k in range(len(parent)):
+        out[k, [k] + anc[k]] = m[k, [k] + anc[k]]
+    return out
+
+
+@pytest.mark.parametrize("parent", [
+    None,  # the hexapod: a free joint's chain of 6 and six legs of 3 from its last dof
+    [-1, 0, 1, 2, 2, 4, 2, 6, 7],  # a trunk of 3 and chains of 1, 2 and 3 dofs
+    [-1, 0, 1, 2],  # one chain: all trunk
+])
+def test_factor_is_mj_factorM_and_solve_solves(parent):
+    parent = list(_stance_model().dof_parentid) if parent is None else parent
+    rng = np.random.default_rng(len(parent))
+    tree = mjx_tree.tree_of(parent)
+    a = _tree_spd(parent, rng)
+    f = np.asarray(jax.jit(lambda a: mjx_tree.factor(a, tree))(jnp.asarray(a, jnp.float32)))
+    ref = _mj_factor(a, parent)
+    np.testing.assert_allclose(f, ref, rtol=2e-4, atol=2e-5 * np.abs(ref).max())
+    assert np.all(f[ref == 0] == 0)  # nothing outside the pattern
+    for b in (rng.normal(size=len(parent)), rng.normal(size=(len(parent), 3))):
+        x = np.asarray(mjx_tree.solve(jnp.asarray(f), jnp.asarray(b, jnp.float32), tree))
+        want = np.linalg.solve(a, b)
+        np.testing.assert_allclose(x, want, rtol=1e-3, atol=1e-4 * np.abs(want).max())
+
+
+def test_tree_of_the_hexapod_and_the_trees_it_refuses():
+    tree = mjx_tree.tree_of(_stance_model().dof_parentid)
+    assert tree.trunk == 6 and [g.tolist() for g in tree.groups] == [[[6 + 3 * leg + j for j in range(3)]
+                                                                      for leg in range(6)]]
+    with pytest.raises(mjx_tree.TreeModelError, match="2 trees"):
+        mjx_tree.tree_of([-1, 0, -1, 2])
+    with pytest.raises(mjx_tree.TreeModelError, match="dof 2 has 2 children on a branch"):
+        mjx_tree.tree_of([-1, 0, 0, 1, 2, 2])
+    with pytest.raises(mjx_tree.TreeModelError, match="must come before"):
+        mjx_tree.tree_of([-1, 2, 0])
+
+
+_TWO_ARMS = """
+<mujoco><worldbody><geom type="plane" size="1 1 .1"/>
+  <body><freejoint/><geom size=".05" contype="0" conaffinity="0"/>
+    <body name="a" pos=".1 0 0"><joint axis="0 1 0"/><geom size=".02" contype="{ct}" conaffinity="1"/></body>
+    <body pos="-.1 0 0"><joint axis="0 1 0"/><geom size=".02" contype="{ct}" conaffinity="1"/></body>
+  </body></worldbody>{extra}</mujoco>"""
+
+
+def test_check_model_refuses_constraints_that_couple_branches():
+    mjx_tree.check_model(_stance_model())  # feet against the world only
+    mjx_tree.check_model(mujoco.MjModel.from_xml_string(_TWO_ARMS.format(ct=0, extra="")))  # arms on the floor
+    with pytest.raises(mjx_tree.TreeModelError, match="may collide, and their bodies lie on different branches"):
+        mjx_tree.check_model(mujoco.MjModel.from_xml_string(_TWO_ARMS.format(ct=1, extra="")))  # and each other
+    weld = _TWO_ARMS.format(ct=0, extra='<equality><weld body1="a"/></equality>')
+    with pytest.raises(mjx_tree.TreeModelError, match="1 equality constraints"):
+        mjx_tree.check_model(mujoco.MjModel.from_xml_string(weld))
+
+
+def test_use_swaps_the_factorisations_in_its_thread_only_and_restores_them():
+    model = _stance_model()
+    before = smooth.jax, solver.jax
+    a = jnp.asarray(_tree_spd(list(model.dof_parentid), np.random.default_rng(1)), jnp.float32)
+    seen = {}
+    with mjx_tree.use(model):
+        assert smooth.jax.scipy.linalg.cho_factor is mjx_tree.cho_factor
+        ours, _ = solver.jax.scipy.linalg.cho_factor(a)
+        other = threading.Thread(target=lambda: seen.update(f=solver.jax.scipy.linalg.cho_factor(a)[0]))
+        other.start()
+        other.join()
+        assert solver.jax.scipy.linalg.cho_factor(jnp.eye(3))[0].shape == (3, 3)  # another size: jax's own
+    assert (smooth.jax, solver.jax) == before
+    np.testing.assert_allclose(ours, mjx_tree.factor(a, mjx_tree.tree_of(model.dof_parentid)))
+    np.testing.assert_allclose(seen["f"], jax.scipy.linalg.cho_factor(a)[0], rtol=1e-6)  # jax's own there
+    with mjx_tree.use(None):
+        assert smooth.jax is jax
+
+
+def test_stance_step_keeps_its_physics_and_its_cholesky_calls_go():
+    """One step of the stance world from a standing pose, traced inside the block: MJX's
+    state to float32 round-off, and no Cholesky or triangular solve left in the program."""
+    config = trials.TrialConfig(backend="mjx")
+    model, physics = trials.world_model(config), config.sim
+    mx = mjx.put_model(model)
+    with mjx_collision.use(physics.mjx_contacts, physics.mjx_collider):
+        d = mjx.make_data(mx).replace(qpos=jnp.asarray(model.qpos0, jnp.float32))
+        plain = jax.jit(lambda m, d: mjx.step(m, d))
+        text_plain, out_plain = plain.lower(mx, d).as_text(), plain(mx, d)
+        with mjx_tree.use(model):
+            tree = jax.jit(lambda m, d: mjx.step(m, d))
+            text_tree, out_tree = tree.lower(mx, d).as_text(), tree(mx, d)
+    assert "cholesky" in text_plain and "cholesky" not in text_tree and "triangular_solve" not in text_tree
+    for name in ("qpos", "qvel", "qacc"):
+        np.testing.assert_allclose(getattr(out_tree, name), getattr(out_plain, name), rtol=1e-3, atol=1e-4,
+                                   err_msg=name)
+
+
+def test_a_changed_mjx_is_refused_before_anything_is_swapped(monkeypatch):
+    mjx_tree.check_mjx()
+    assert mjx_tree.fingerprint() == mjx_tree.AUDITED_FINGERPRINT
+    monkeypatch.setattr(mjx_tree, "_CHECKED", [])
+    monkeypatch.setattr(mjx_tree, "AUDITED_FINGERPRINT", dict(mjx_tree.AUDITED_FINGERPRINT,
+                                                              **{"solver._update_gradient": "0" * 16}))
+    before = solver.jax
+    with pytest.raises(mjx_collision.MJXChangedError, match=r"changed: solver\._update_gradient"):
+        with mjx_tree.use(_stance_model()):
+            pass
+    assert solver.jax is before
