@@ -279,6 +279,14 @@ def fingerprint(names=None, modules=None) -> dict[str, str]:
 _CHECKED: list[bool] = []  # one successful check per process
 
 
+def changed(audited: dict[str, str], modules: dict | None = None) -> list[str]:
+    """``"module.function (digest)"`` for each function of ``audited`` (name: audited digest)
+    whose source in the installed mujoco-mjx is not the audited one; ``modules`` as for
+    :func:`fingerprint`."""
+    found = fingerprint(audited, modules)
+    return [f"{name} ({found[name]})" for name in sorted(audited) if found[name] != audited[name]]
+
+
 def check_mjx() -> None:
     """Raises :class:`MJXChangedError` unless the installed mujoco-mjx is AUDITED_MJX with the
     audited source of every private function the colliders rely on (and MJX's own table entry
@@ -293,10 +301,9 @@ def check_mjx() -> None:
         problems.append(f"release {release} (audited: {AUDITED_MJX})")
     if KEY not in collision_driver._COLLISION_FUNC:
         problems.append("collision_driver._COLLISION_FUNC has no (HFIELD, SPHERE) entry")
-    found = fingerprint()
-    changed = sorted(name for name, digest in AUDITED_FINGERPRINT.items() if found[name] != digest)
-    if changed:
-        problems.append("changed since the audit: " + ", ".join(f"{n} ({found[n]})" for n in changed))
+    moved = changed(AUDITED_FINGERPRINT)
+    if moved:
+        problems.append("changed since the audit: " + ", ".join(moved))
     if problems:
         raise MJXChangedError(
             "foothold.mjx_collision corrects mujoco-mjx " + AUDITED_MJX + "; the installed one differs: "

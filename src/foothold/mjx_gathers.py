@@ -151,12 +151,11 @@ def check_mjx() -> None:
     is not the audited one."""
     if _CHECKED:
         return
-    found = fingerprint()
-    changed = sorted(name for name, digest in AUDITED_FINGERPRINT.items() if found[name] != digest)
+    changed = mjx_collision.changed(AUDITED_FINGERPRINT, {"scan": scan, "math": math})
     if changed:
         raise mjx_collision.MJXChangedError(
             "foothold.mjx_gathers replaces parts of mujoco-mjx " + mjx_collision.AUDITED_MJX + " that changed: "
-            + ", ".join(f"{n} ({found[n]})" for n in changed) + ". Check that scan.body_tree still sums "
+            + ", ".join(changed) + ". Check that scan.body_tree still sums "
             "children into parents with jax.ops.segment_sum of static ids and that axis_angle_to_quat "
             "still returns (cos, axis sin) of the half angle, then update AUDITED_FINGERPRINT.")
     _CHECKED.append(True)

@@ -54,6 +54,9 @@ AUDITED_FINGERPRINT = {
 }
 
 
+_AUDITED_MODULES = {"smooth": smooth, "forward": forward, "solver": solver}
+
+
 class TreeModelError(ValueError):
     """A model whose constraints may couple two branches of its dof tree."""
 
@@ -258,7 +261,7 @@ def check_model(model: mujoco.MjModel) -> None:
 
 def fingerprint() -> dict[str, str]:
     """The digests of AUDITED_FINGERPRINT's functions as found in the installed mujoco-mjx."""
-    return mjx_collision.fingerprint(AUDITED_FINGERPRINT, {"smooth": smooth, "forward": forward, "solver": solver})
+    return mjx_collision.fingerprint(AUDITED_FINGERPRINT, _AUDITED_MODULES)
 
 
 _CHECKED: list[bool] = []  # one successful check per process, before anything is patched
@@ -269,12 +272,11 @@ def check_mjx() -> None:
     factorisations whose source is not the audited one."""
     if _CHECKED:
         return
-    found = fingerprint()
-    changed = sorted(name for name, digest in AUDITED_FINGERPRINT.items() if found[name] != digest)
+    changed = mjx_collision.changed(AUDITED_FINGERPRINT, _AUDITED_MODULES)
     if changed:
         raise mjx_collision.MJXChangedError(
             "foothold.mjx_tree replaces the factorisations of mujoco-mjx " + mjx_collision.AUDITED_MJX
-            + " in functions that changed: " + ", ".join(f"{n} ({found[n]})" for n in changed)
+            + " in functions that changed: " + ", ".join(changed)
             + ". Check that each still factorises a dense (nv, nv) inertia-like matrix with "
             "jax.scipy.linalg.cho_factor and uses the factor only through cho_solve, then update "
             "AUDITED_FINGERPRINT.")
