@@ -145,3 +145,13 @@ def test_a_changed_mjx_is_refused_before_anything_is_swapped(monkeypatch):
         with mjx_tree.use(_stance_model()):
             pass
     assert solver.jax is before
+
+
+def test_the_option_is_a_bool_in_the_physics_config_and_off_by_default():
+    from foothold import sim
+
+    assert not sim.SimConfig().mjx_tree and not trials.STANCE_PHYSICS.mjx_tree
+    assert sim.SimConfig(mjx_tree=1).mjx_tree is True
+    with pytest.raises(ValueError, match="mjx_tree must be True or False"):
+        sim.SimConfig(mjx_tree=2)
+    assert trials.TrialConfig().with_overrides(mjx_tree=1).sim.mjx_tree is True
