@@ -362,6 +362,23 @@ def test_deterministic_xla_request(monkeypatch):
     assert os.environ["XLA_FLAGS"] == ""
 
 
+def test_lazy_gpu_memory_request(monkeypatch):
+    import os
+
+    import jax.numpy as jnp
+    from jax._src import xla_bridge
+
+    monkeypatch.setenv(collect.PREALLOCATE_ENV, "true")
+    assert not collect.request_lazy_gpu_memory()  # the user's choice is kept
+    monkeypatch.setenv(collect.PREALLOCATE_ENV, "false")
+    assert collect.request_lazy_gpu_memory()
+    monkeypatch.delenv(collect.PREALLOCATE_ENV)
+    jnp.zeros(1).block_until_ready()  # a JAX backend exists now: too late
+    assert not collect.request_lazy_gpu_memory() and collect.PREALLOCATE_ENV not in os.environ
+    monkeypatch.setattr(xla_bridge, "_backends", {})  # as before JAX starts
+    assert collect.request_lazy_gpu_memory() and os.environ[collect.PREALLOCATE_ENV] == "false"
+
+
 # --- concurrent writers, damaged manifests, interrupts (issue 14) -------------------------
 
 # The sweep of the subprocess tests: TINY on MuJoCo C, each batch slowed by 1 s so that runs overlap

@@ -228,6 +228,28 @@ def request_deterministic_xla() -> bool:
     return True
 
 
+PREALLOCATE_ENV = "XLA_PYTHON_CLIENT_PREALLOCATE"
+
+
+def request_lazy_gpu_memory() -> bool:
+    """Asks JAX's GPU client to take device memory as the program needs it instead of
+    reserving most of it at start-up; returns whether the request is in effect.
+
+    Reserving the memory took about 1.1 s of every sweep's start on one H100 (physics.md §6),
+    and a sweep uses what it sizes its shards by anyway (``devices.free_bytes`` reads the
+    client's limit, which is the same either way). Like :func:`request_deterministic_xla` it
+    must come before JAX starts a backend; a value the user set is kept. Results do not depend
+    on it."""
+    if PREALLOCATE_ENV in os.environ:
+        return os.environ[PREALLOCATE_ENV].lower() in ("false", "0")
+    from jax._src import xla_bridge  # private, but the only way to know whether it is too late
+
+    if getattr(xla_bridge, "_backends", None):
+        return False
+    os.environ[PREALLOCATE_ENV] = "false"
+    return True
+
+
 # "auto" splits a sweep into at least this many shards where the shard size comes from device
 # memory, so that the host plans one shard while the devices run another...
 PIPELINE_SHARDS = 2
@@ -363,6 +385,7 @@ def collect_primitives(
         config = dataclasses.replace(config, shard_trials=shard_trials)  # checked by SweepConfig
     group = processes or devices.ProcessGroup()
     deterministic_xla = request_deterministic_xla()  # before JAX starts (resolve_backend, the group)
+    request_lazy_gpu_memory()
     group.initialize()
     config = resolve_backend(config, backend)
     if config.trial.backend != "c" and run_batch is None:  # mujoco.mjx's import while JAX starts the GPUs

@@ -84,6 +84,7 @@ def run_pipeline(config: PipelineConfig | str, out: str, *, resume: bool = False
     config = preset(config) if isinstance(config, str) else config
     # Before JAX starts any backend (run metadata names the device): GPU sweeps reproducible.
     collect.request_deterministic_xla()
+    collect.request_lazy_gpu_memory()
     # Every input is checked before the first stage runs, so a bad flag never costs a sweep.
     if not Path(config.terrain).exists():
         raise PipelineError(f"terrain {config.terrain} not found")

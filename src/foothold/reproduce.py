@@ -105,6 +105,7 @@ def reproduce(config: ReproduceConfig, out, *, progress: bool = True) -> dict:
     from foothold.scorer import Scorer
 
     collect.request_deterministic_xla()
+    collect.request_lazy_gpu_memory()
     config = config.resolved()  # recorded resolved
     test = experiments.test_terrain(config.experiment)
     experiments.check_fits(config.experiment, test)  # before any stage runs
