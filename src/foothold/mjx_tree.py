@@ -13,12 +13,14 @@ ancestor of the other. A constraint row whose Jacobian lies on one branch (a con
 body and the world, a joint limit, a dof's friction) adds ``Jᵀ D J`` terms on that branch
 only, so the Hessian has the same pattern, and its ``L D Lᵀ`` factor in MuJoCo's dof order has
 no fill-in (``mj_factorM``: rows from the last dof to the first, each eliminated into its
-ancestors). :func:`factor` and :func:`solve` compute that factor and solve with it entry by
-entry, unrolled over the model's dof tree when traced: a few hundred multiplies and adds per
-world (about 600 for the hexapod's 24 dofs), elementwise over the batch, which XLA fuses instead of
-launching a solver. The factor is stored in the ``(nv, nv)`` array that MJX keeps its
-Cholesky factor in (``Data.qLD``): ``D`` on the diagonal, ``L[k, i]`` at ``(k, i)`` for each
-ancestor ``i`` of ``k``, zeros elsewhere; only :func:`solve` reads it.
+ancestors). :func:`factor` and :func:`solve` compute that factor and solve with it for a tree
+of a trunk (the free joint's chain) and chains hung from its end (the legs): each chain is
+eliminated into a small dense matrix of the trunk and itself, vectorised over the chains of one
+length, their updates of the trunk are summed, and the trunk goes last (:class:`Tree`). The
+factor is stored in the ``(nv, nv)`` array that MJX keeps its Cholesky factor in
+(``Data.qLD``): ``D`` on the diagonal, ``L[k, i]`` at ``(k, i)`` for each ancestor ``i`` of
+``k``, zeros elsewhere; only :func:`solve` reads it. (Unrolled entry by entry, the same
+factorisation ran faster on a GPU but made XLA compile for a minute; physics.md §6.)
 
 :func:`use` swaps both in for ``jax.scipy.linalg.cho_factor`` and ``cho_solve`` as MJX's
 ``smooth``, ``forward`` and ``solver`` modules see them, for one model, in the thread inside a
