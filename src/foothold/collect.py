@@ -207,6 +207,13 @@ RunBatch = Callable[[trials.TrialBatch, trials.TrialConfig], trials.TrialResult]
 _DETERMINISTIC_XLA_FLAG = "--xla_gpu_deterministic_ops=true"
 
 
+def _backend_started() -> bool:
+    """Whether JAX has started a backend in this process (too late for settings it reads then)."""
+    from jax._src import xla_bridge  # private, but the only way to know whether it is too late
+
+    return bool(getattr(xla_bridge, "_backends", None))
+
+
 def request_deterministic_xla() -> bool:
     """Asks XLA for deterministic GPU kernels; returns whether the request is in effect.
 
@@ -220,9 +227,7 @@ def request_deterministic_xla() -> bool:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_gpu_deterministic_ops" in flags:
         return _DETERMINISTIC_XLA_FLAG in flags.split()
-    from jax._src import xla_bridge  # private, but the only way to know whether it is too late
-
-    if getattr(xla_bridge, "_backends", None):
+    if _backend_started():
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {_DETERMINISTIC_XLA_FLAG}".strip()
     return True
@@ -242,9 +247,7 @@ def request_lazy_gpu_memory() -> bool:
     on it."""
     if PREALLOCATE_ENV in os.environ:
         return os.environ[PREALLOCATE_ENV].lower() in ("false", "0")
-    from jax._src import xla_bridge  # private, but the only way to know whether it is too late
-
-    if getattr(xla_bridge, "_backends", None):
+    if _backend_started():
         return False
     os.environ[PREALLOCATE_ENV] = "false"
     return True

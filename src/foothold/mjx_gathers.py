@@ -50,6 +50,8 @@ AUDITED_FINGERPRINT = {
     "math.axis_angle_to_quat": "8b4c6664f2528351",
 }
 
+_AUDITED_MODULES = {"scan": scan, "math": math}  # the names AUDITED_FINGERPRINT uses
+
 _LOCK = threading.RLock()  # one patching block at a time: the patched names are module globals
 
 
@@ -140,7 +142,7 @@ class _Jax:  # the name ``jax`` in scan.py inside the block: jax itself but for 
 
 def fingerprint() -> dict[str, str]:
     """The digests of AUDITED_FINGERPRINT's functions as found in the installed mujoco-mjx."""
-    return mjx_collision.fingerprint(AUDITED_FINGERPRINT, {"scan": scan, "math": math})
+    return mjx_collision.fingerprint(AUDITED_FINGERPRINT, _AUDITED_MODULES)
 
 
 _CHECKED: list[bool] = []  # one successful check per process, before anything is patched
@@ -151,7 +153,7 @@ def check_mjx() -> None:
     is not the audited one."""
     if _CHECKED:
         return
-    changed = mjx_collision.changed(AUDITED_FINGERPRINT, {"scan": scan, "math": math})
+    changed = mjx_collision.changed(AUDITED_FINGERPRINT, _AUDITED_MODULES)
     if changed:
         raise mjx_collision.MJXChangedError(
             "foothold.mjx_gathers replaces parts of mujoco-mjx " + mjx_collision.AUDITED_MJX + " that changed: "
