@@ -1,13 +1,14 @@
 """One factorisation and solve of the stance world's inertia-like matrices, batched: MJX's dense
 Cholesky (``jax.scipy.linalg.cho_factor`` / ``cho_solve``, cuSOLVER on a GPU) against
-``foothold.mjx_tree``'s tree-sparse LDLᵀ (physics.md §6).
+``foothold.mjx_tree``'s tree-sparse LDLᵀ, as XLA ops (``tree``) and as its Pallas kernels
+(``kernel_<warps>w``; in Pallas' interpreter off the GPU) (physics.md §6).
 
-    PYTHONPATH=src python benchmarks/mjx_tree_factor.py [--batch 16384]
+    PYTHONPATH=src python benchmarks/mjx_tree_factor.py [--batch 16384] [--warps 1 2 4]
 
 Random symmetric positive definite matrices with the hexapod's dof-tree pattern, each scaled
 per world; ten factor-and-solve rounds per call inside one jitted scan, the fastest of five
 calls after a first (compile) call. Prints one JSON line: microseconds per factor and solve of
-the whole batch, and the largest difference of the two solutions.
+the whole batch for each form, and each form's largest difference from the Cholesky solution.
 """
 from __future__ import annotations
 
@@ -42,6 +43,10 @@ def tree_matrices(parent, n: int, rng) -> np.ndarray:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=None, help="matrices (default 16384 on a GPU, 1024 on the CPU)")
+    parser.add_argument("--warps", type=int, nargs="*", default=[mjx_tree.KERNEL_WARPS],
+                        help="the Pallas kernels' warps per program, one variant each (default: the module's)")
+    parser.add_argument("--forms", nargs="*", default=None,
+                        help="only the forms whose names start so (cho, tree, kernel)")
     args = parser.parse_args(argv)
     n = args.batch or (16384 if jax.default_backend() == "gpu" else 1024)
     parent = trials.world_model(trials.TrialConfig(backend="mjx")).dof_parentid
@@ -57,24 +62,36 @@ def main(argv=None) -> int:
             return (a, b + 1e-3 * factor_solve(a, b)), None
         return jax.jit(jax.vmap(lambda a, b: jax.lax.scan(body, (a, b), None, rounds)[0][1]))
 
+    kernels = mjx_tree.kernels(tree.parent, interpret=jax.default_backend() != "gpu")
     variants = {
-        "cho": lambda a, b: jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a), b),
-        "tree": lambda a, b: mjx_tree.solve(mjx_tree.factor(a, tree), b, tree),
+        "cho": (lambda a, b: jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a), b), None),
+        "tree": (lambda a, b: mjx_tree.solve(mjx_tree.factor(a, tree), b, tree), None),
     }
+    for warps in args.warps:
+        variants[f"kernel_{warps}w"] = (lambda a, b: kernels.solve(kernels.factor(a), b), warps)
     out = {"device": jax.devices()[0].device_kind, "batch": n}
     results = {}
-    for name, fn in variants.items():
-        run = program(fn)
+    for name, (fn, warps) in variants.items():
+        if args.forms and not any(name.startswith(f) for f in args.forms):
+            continue
+        if warps is not None:
+            mjx_tree.KERNEL_WARPS = warps  # read while tracing
         t = time.perf_counter()
+        lowered = program(fn).lower(a, b)
+        lower_s = time.perf_counter() - t
+        run = lowered.compile()
+        compile_s = time.perf_counter() - t - lower_s
         results[name] = jax.block_until_ready(run(a, b))
-        first = time.perf_counter() - t
         times = []
         for _ in range(5):
             t = time.perf_counter()
             jax.block_until_ready(run(a, b))
             times.append(time.perf_counter() - t)
-        out[name] = {"first_s": round(first, 2), "per_factor_solve_us": round(min(times) / rounds * 1e6, 1)}
-    out["max_abs_difference"] = float(jnp.max(jnp.abs(results["cho"] - results["tree"])))
+        out[name] = {"lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2),
+                     "per_factor_solve_us": round(min(times) / rounds * 1e6, 1)}
+        if "cho" in results and name != "cho":
+            out[name]["max_abs_difference"] = float(jnp.max(jnp.abs(results["cho"] - results[name])))
+        print(name, json.dumps(out[name]), file=sys.stderr, flush=True)
     print(json.dumps(out))
     return 0
 

@@ -34,6 +34,7 @@ MJX's own by round-off (physics.md §6 for the speed and the agreement with MuJo
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 from typing import NamedTuple
 
@@ -225,6 +226,235 @@ def solve(f, b, tree: Tree):
     return jp.concatenate(parts)[np.argsort(order)]
 
 
+# --- one GPU kernel per factorisation and per solve (Pallas on Triton) -----------------------
+#
+# The forms above are XLA programs of small tensors: vectorised over the chains they are a few
+# dozen kernels per factor; unrolled entry by entry, XLA fuses them into hundreds of kernels and
+# compiles for a minute (physics.md §6). The kernels below are the factor and the solve as one
+# Triton kernel each: one world per GPU thread, the factor's entries in registers, mj_factorM's
+# and mj_solveLD's loops unrolled at trace time over the tree's pattern, and the chains of a
+# group eliminated side by side as the columns of small tensors (runs of a power of two of
+# chains whose dofs step evenly: the hexapod's six legs are a run of four and one of two), so
+# that the unrolled program, and Triton's compile, stay small. MJX's step is traced per world
+# and batched by ``vmap``; a custom batching rule hands the whole batch to one launch. Off the
+# GPU they run in Pallas' interpreter (for the tests), and :func:`use` keeps the XLA form there.
+
+KERNEL_WARPS = 1  # warps of a Triton program: 32 worlds each (physics.md §6)
+
+
+class _Run(NamedTuple):
+    """``size`` chains of one length side by side: chain ``c``'s ``r``-th dof is
+    ``dofs[r] + c * step``."""
+
+    dofs: tuple[int, ...]
+    size: int
+    step: int
+
+
+def _runs(tree: Tree) -> list[_Run]:
+    """The tree's chains as runs of a power of two (the binary digits of each group's count)
+    of chains whose dofs step evenly; a group that does not step evenly, chain by chain."""
+    runs = []
+    for group in tree.groups:
+        steps = np.diff(group, axis=0)
+        even = len(group) > 1 and np.all(steps == steps[0, 0])
+        c = 0
+        while c < len(group):
+            size = 1 << (len(group) - c).bit_length() - 1 if even else 1
+            runs.append(_Run(tuple(int(d) for d in group[c]), size, int(steps[0, 0]) if even else 0))
+            c += size
+    return runs
+
+
+def _entries(ref, rows, nv: int, run: _Run, k: int, i: int, col_step: int):
+    """The ref's view of entries ``(run.dofs[k] + c * step, i + c * col_step)`` of the worlds'
+    flattened ``(nv, nv)`` matrices (a ref of (nv * nv, worlds)), one row per chain of the run."""
+    from jax.experimental import pallas as pl
+
+    return ref.at[pl.ds(run.dofs[k] * nv + i, run.size, run.step * nv + col_step), rows]
+
+
+def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, block):
+    from jax.experimental import pallas as pl
+
+    rows = pl.ds(pl.program_id(0) * block, block)
+    t = trunk
+    tr = {(k, i): a_ref[k * nv + i, rows] for k in range(t) for i in range(k + 1)}
+    for run in runs:  # each chain eliminated into its trunk block, the chains of a run side by side
+        n = len(run.dofs)
+        x = {(r, i): _entries(a_ref, rows, nv, run, r, i, 0)[...] for r in range(n) for i in range(t)}
+        y = {(r, q): _entries(a_ref, rows, nv, run, r, run.dofs[q], run.step)[...]
+             for r in range(n) for q in range(r + 1)}
+        update = {}  # the chains' terms of the trunk block, summed over them at the end
+        for r in reversed(range(n)):  # mj_factorM from the chain's tip
+            inv_d = 1.0 / y[r, r]
+            for q in reversed(range(r)):
+                tmp = y[r, q] * inv_d
+                for q2 in range(q + 1):
+                    y[q, q2] = y[q, q2] - tmp * y[r, q2]
+                for i in range(t):
+                    x[q, i] = x[q, i] - tmp * x[r, i]
+                y[r, q] = tmp
+            for i in reversed(range(t)):
+                tmp = x[r, i] * inv_d
+                for j in range(i + 1):
+                    term = tmp * x[r, j]
+                    update[i, j] = update[i, j] + term if (i, j) in update else term
+                x[r, i] = tmp
+        for (i, j), term in update.items():
+            tr[i, j] = tr[i, j] - jp.sum(term, axis=0)
+        for (r, i), v in x.items():
+            _entries(f_ref, rows, nv, run, r, i, 0)[...] = v
+        for (r, q), v in y.items():
+            _entries(f_ref, rows, nv, run, r, run.dofs[q], run.step)[...] = v
+    for k in reversed(range(t)):  # the trunk, a chain from the root
+        inv_d = 1.0 / tr[k, k]
+        for i in reversed(range(k)):
+            tmp = tr[k, i] * inv_d
+            for j in range(i + 1):
+                tr[i, j] = tr[i, j] - tmp * tr[k, j]
+            tr[k, i] = tmp
+    for (k, i), v in tr.items():  # f_ref is zero outside the pattern
+        f_ref[k * nv + i, rows] = v
+
+
+def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, block):
+    from jax.experimental import pallas as pl
+
+    rows = pl.ds(pl.program_id(0) * block, block)
+    t = trunk
+    lt = {(k, i): f_ref[k * nv + i, rows] for k in range(t) for i in range(k)}
+    inv_dt = [1.0 / f_ref[k * nv + k, rows] for k in range(t)]
+    chains = []
+    for run in runs:
+        n = len(run.dofs)
+        lx = {(r, i): _entries(f_ref, rows, nv, run, r, i, 0)[...] for r in range(n) for i in range(t)}
+        ly = {(r, q): _entries(f_ref, rows, nv, run, r, run.dofs[q], run.step)[...]
+              for r in range(n) for q in range(r + 1)}
+        chains.append((run, lx, ly, [1.0 / ly[r, r] for r in range(n)]))
+
+    def b_entries(ref, run, r, c):
+        return ref.at[pl.ds(run.dofs[r] * n_cols + c, run.size, run.step * n_cols), rows]
+
+    for c in range(n_cols):  # mj_solveLD, column by column of b
+        xt = [b_ref[k * n_cols + c, rows] for k in range(t)]
+        xs = []
+        for run, lx, ly, _ in chains:  # x <- inv(Lᵀ) x, from the chains' tips ...
+            n = len(run.dofs)
+            x = [b_entries(b_ref, run, r, c)[...] for r in range(n)]
+            pushed = [None] * t
+            for r in reversed(range(n)):
+                for q in range(r):
+                    x[q] = x[q] - ly[r, q] * x[r]
+                for i in range(t):
+                    term = lx[r, i] * x[r]
+                    pushed[i] = term if pushed[i] is None else pushed[i] + term
+            for i in range(t):
+                xt[i] = xt[i] - jp.sum(pushed[i], axis=0)
+            xs.append(x)
+        for k in reversed(range(t)):  # ... and the trunk
+            for i in range(k):
+                xt[i] = xt[i] - lt[k, i] * xt[k]
+        xt = [v * d for v, d in zip(xt, inv_dt)]
+        for k in range(t):  # x <- inv(D) x, then inv(L) x from the root
+            for i in range(k):
+                xt[k] = xt[k] - lt[k, i] * xt[i]
+        for (run, lx, ly, inv_d), x in zip(chains, xs):
+            n = len(run.dofs)
+            x = [v * d for v, d in zip(x, inv_d)]
+            for r in range(n):
+                for i in range(t):
+                    x[r] = x[r] - lx[r, i] * xt[i][None, :]
+                for q in range(r):
+                    x[r] = x[r] - ly[r, q] * x[q]
+                b_entries(x_ref, run, r, c)[...] = x[r]
+        for k in range(t):
+            x_ref[k * n_cols + c, rows] = xt[k]
+
+
+def _launch(kernel, inputs, pads, out_rows: int, interpret: bool, zeroed: bool = False):
+    """``kernel`` over the columns (the worlds) of ``inputs`` (each (entries, batch)) in programs
+    of ``32 * KERNEL_WARPS`` columns, so that a world's entry is one coalesced load for the
+    program's worlds; a partial last program is padded with the columns ``pads``. ``zeroed``:
+    the output starts as zeros (an input the kernel writes in place)."""
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pltriton
+
+    block = 32 * KERNEL_WARPS
+    batch = inputs[0].shape[1]
+    padded = -(-batch // block) * block
+    if padded != batch:
+        inputs = [jp.concatenate([x, jp.broadcast_to(jp.asarray(pad, x.dtype)[:, None], (x.shape[0], padded - batch))],
+                                 axis=1) for x, pad in zip(inputs, pads)]
+    if zeroed:
+        inputs = [*inputs, jp.zeros((out_rows, padded), inputs[0].dtype)]
+    out = pl.pallas_call(
+        functools.partial(kernel, block=block),
+        out_shape=jax.ShapeDtypeStruct((out_rows, padded), inputs[0].dtype),
+        grid=(padded // block,),
+        input_output_aliases={len(inputs) - 1: 0} if zeroed else {},
+        compiler_params=pltriton.CompilerParams(num_warps=KERNEL_WARPS, num_stages=1),
+        interpret=interpret,
+    )(*inputs)
+    return out[:, :batch] if padded != batch else out
+
+
+class Kernels(NamedTuple):
+    """The kernels of one tree: ``factor(a)`` and ``solve(f, b)`` as :func:`factor` and
+    :func:`solve` (per world; batched by ``vmap`` into one launch), and ``factor_batch`` /
+    ``solve_batch`` over a leading batch axis."""
+
+    factor: object
+    solve: object
+    factor_batch: object
+    solve_batch: object
+
+
+@functools.lru_cache(maxsize=None)
+def kernels(parent: tuple[int, ...], interpret: bool = False) -> Kernels:
+    """The Pallas kernels of the tree of ``dof_parentid`` ``parent``; ``interpret`` runs them in
+    Pallas' interpreter (any backend) instead of compiling them with Triton (a GPU)."""
+    tree = tree_of(parent)
+    nv, shape = tree.nv, dict(trunk=tree.trunk, runs=_runs(tree), nv=tree.nv)
+    eye = np.eye(nv, dtype=np.float32).reshape(-1)  # padding rows: a factor and a solve of them stay finite
+
+    def factor_batch(a):  # the kernels see the worlds' entries as rows: XLA transposes around them
+        batch = a.shape[0]
+        f = _launch(functools.partial(_factor_kernel, **shape), [a.reshape(batch, nv * nv).T], [eye],
+                    nv * nv, interpret, zeroed=True)
+        return f.T.reshape(batch, nv, nv)
+
+    def solve_batch(f, b):
+        batch, vector = f.shape[0], b.ndim == 2
+        b = b[..., None] if vector else b
+        n = b.shape[-1]
+        x = _launch(functools.partial(_solve_kernel, n_cols=n, **shape),
+                    [f.reshape(batch, nv * nv).T, b.reshape(batch, nv * n).T], [eye, np.zeros(nv * n, np.float32)],
+                    nv * n, interpret)
+        x = x.T.reshape(batch, nv, n)
+        return x[..., 0] if vector else x
+
+    @jax.custom_batching.custom_vmap
+    def factor_one(a):
+        return factor_batch(a[None])[0]
+
+    @factor_one.def_vmap
+    def _factor_rule(axis_size, in_batched, a):
+        (batched,) = in_batched
+        return factor_batch(a if batched else jp.broadcast_to(a, (axis_size, *a.shape))), True
+
+    @jax.custom_batching.custom_vmap
+    def solve_one(f, b):
+        return solve_batch(f[None], b[None])[0]
+
+    @solve_one.def_vmap
+    def _solve_rule(axis_size, in_batched, f, b):
+        f, b = (x if batched else jp.broadcast_to(x, (axis_size, *x.shape)) for x, batched in zip((f, b), in_batched))
+        return solve_batch(f, b), True
+
+    return Kernels(factor_one, solve_one, factor_batch, solve_batch)
+
+
 def check_model(model: mujoco.MjModel) -> None:
     """Raises :class:`TreeModelError` unless every constraint row ``model`` can produce lies on
     one branch of its dof tree: no equality constraints, tendons or flexes, and each geom pair
@@ -286,34 +516,36 @@ def check_mjx() -> None:
 
 
 _LOCK = threading.RLock()  # one patching block at a time: the patched names are module globals
-_ACTIVE: list[tuple[int, int, Tree]] = []  # (thread, nv, tree) of the block in force
+_ACTIVE: list[tuple[int, int, Tree, Kernels | None]] = []  # (thread, nv, tree, kernels) of the block in force
 
 
-def _in_force(a) -> Tree | None:
+def _in_force(a) -> tuple[Tree, Kernels | None] | None:
     if not _ACTIVE:
         return None
-    thread, nv, tree = _ACTIVE[-1]
+    thread, nv, tree, kernel = _ACTIVE[-1]
     if thread != threading.get_ident() or tuple(a.shape) != (nv, nv):
         return None
-    return tree
+    return tree, kernel
 
 
 def cho_factor(a, lower=False, overwrite_a=False, check_finite=True):
     """``jax.scipy.linalg.cho_factor`` as MJX sees it inside :func:`use`: the tree factor for
     the block's model's ``(nv, nv)`` matrices in the block's thread, jax's own otherwise."""
-    tree = _in_force(a)
-    if tree is None:
+    found = _in_force(a)
+    if found is None:
         return jax.scipy.linalg.cho_factor(a, lower, overwrite_a, check_finite)
-    return factor(a, tree), False
+    tree, kernel = found
+    return (factor(a, tree) if kernel is None else kernel.factor(a)), False
 
 
 def cho_solve(c_and_lower, b, overwrite_b=False, check_finite=True):
     """``jax.scipy.linalg.cho_solve`` for :func:`cho_factor`'s factors."""
     c, _ = c_and_lower
-    tree = _in_force(c)
-    if tree is None:
+    found = _in_force(c)
+    if found is None:
         return jax.scipy.linalg.cho_solve(c_and_lower, b, overwrite_b, check_finite)
-    return solve(c, b, tree)
+    tree, kernel = found
+    return solve(c, b, tree) if kernel is None else kernel.solve(c, b)
 
 
 class _Linalg:
@@ -341,22 +573,33 @@ class _Jax:  # the name ``jax`` in MJX's smooth, forward and solver inside the b
 _MODULES = (smooth, forward, solver)
 
 
+KERNEL_FORMS = ("auto", "xla", "pallas", "interpret")
+
+
 @contextlib.contextmanager
-def use(model: mujoco.MjModel | None):
+def use(model: mujoco.MjModel | None, form: str = "auto"):
     """Inside the block (for a ``model``; None: MJX's own), MJX's dense factorisations of that
-    model's ``(nv, nv)`` matrices are traced as :func:`factor` and :func:`solve`; the names
-    are restored when it ends, also on an error."""
+    model's ``(nv, nv)`` matrices are traced as the tree factor and its solve; the names are
+    restored when it ends, also on an error. ``form``: ``"xla"`` :func:`factor` and
+    :func:`solve`, ``"pallas"`` :func:`kernels` compiled by Triton, ``"interpret"`` the kernels
+    in Pallas' interpreter, ``"auto"`` the kernels when JAX's default backend is a GPU and the
+    XLA form otherwise."""
+    if form not in KERNEL_FORMS:
+        raise ValueError(f"form must be one of {KERNEL_FORMS}, got {form!r}")
     if model is None:
         yield
         return
     check_mjx()
     check_model(model)
     tree = tree_of(model.dof_parentid)
+    if form == "auto":
+        form = "pallas" if jax.default_backend() == "gpu" else "xla"
+    kernel = None if form == "xla" else kernels(tree.parent, interpret=form == "interpret")
     with _LOCK:
         before = [module.jax for module in _MODULES]
         for module in _MODULES:
             module.jax = _Jax()
-        _ACTIVE.append((threading.get_ident(), int(model.nv), tree))
+        _ACTIVE.append((threading.get_ident(), int(model.nv), tree, kernel))
         try:
             yield
         finally:
