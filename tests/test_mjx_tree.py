@@ -155,3 +155,77 @@ def test_the_option_is_a_bool_in_the_physics_config_and_off_by_default():
     with pytest.raises(ValueError, match="mjx_tree must be True or False"):
         sim.SimConfig(mjx_tree=2)
     assert trials.TrialConfig().with_overrides(mjx_tree=1).sim.mjx_tree is True
+
+
+def test_the_hexapods_legs_are_two_runs_of_chains_side_by_side():
+    tree = mjx_tree.tree_of(_stance_model().dof_parentid)
+    assert mjx_tree._runs(tree) == [mjx_tree._Run((6, 7, 8), 4, 3), mjx_tree._Run((18, 19, 20), 2, 3)]
+    uneven = mjx_tree.tree_of([-1, 0, 1, 2, 2, 4, 2, 6, 7])  # chains of 1, 2 and 3: one by one
+    assert [(r.dofs, r.size) for r in mjx_tree._runs(uneven)] == [((3,), 1), ((4, 5), 1), ((6, 7, 8), 1)]
+
+
+@pytest.mark.parametrize("parent", [
+    None,  # the hexapod: runs of four legs and of two
+    [-1, 0, 1, 1, 3, 1, 5, 1, 7],  # a trunk of 2, one chain of 1 and three of 2 (a run of two, then one)
+    [-1, 0, 1, 2],  # all trunk
+])
+def test_the_kernels_are_mj_factorM_and_mj_solveLD_over_a_batch(parent):
+    """The Pallas kernels (in Pallas' interpreter) under vmap, over a batch that leaves a partial
+    last program: mj_factorM's factor, zeros outside the pattern, and solves of vectors and of
+    matrices; unbatched calls give the same."""
+    parent = tuple(_stance_model().dof_parentid) if parent is None else tuple(parent)
+    rng = np.random.default_rng(len(parent))
+    a = np.stack([_tree_spd(list(parent), rng) for _ in range(37)])
+    kernels = mjx_tree.kernels(parent, interpret=True)
+    f = np.asarray(jax.jit(jax.vmap(kernels.factor))(jnp.asarray(a, jnp.float32)))
+    ref = np.stack([_mj_factor(m, list(parent)) for m in a])
+    np.testing.assert_allclose(f, ref, rtol=2e-4, atol=2e-5 * np.abs(ref).max())
+    assert np.all(f[ref == 0] == 0)
+    for b in (rng.normal(size=(37, len(parent))), rng.normal(size=(37, len(parent), 3))):
+        x = np.asarray(jax.jit(jax.vmap(kernels.solve))(jnp.asarray(f), jnp.asarray(b, jnp.float32)))
+        want = np.linalg.solve(a, b[..., None] if b.ndim == 2 else b)
+        np.testing.assert_allclose(x, want[..., 0] if b.ndim == 2 else want, rtol=1e-3,
+                                   atol=1e-4 * np.abs(want).max())
+    one = np.asarray(kernels.solve(kernels.factor(jnp.asarray(a[0], jnp.float32)), jnp.asarray(b[0], jnp.float32)))
+    np.testing.assert_allclose(one, x[0], rtol=1e-5, atol=1e-6 * np.abs(x[0]).max())
+
+
+def test_a_vmapped_stance_step_with_the_kernels_keeps_its_physics():
+    """Two worlds' step traced inside ``use(model, "interpret")``: the kernels inside MJX's
+    batched Newton loop, no Cholesky left, and MJX's state to float32 round-off."""
+    config = trials.TrialConfig(backend="mjx")
+    model, physics = trials.world_model(config), config.sim
+    mx = mjx.put_model(model)
+    qpos = jnp.asarray(np.stack([model.qpos0, model.qpos0]), jnp.float32).at[1, 2].add(-0.01)
+    with mjx_collision.use(physics.mjx_contacts, physics.mjx_collider):
+        d = jax.vmap(lambda q: mjx.make_data(mx).replace(qpos=q))(qpos)
+        step = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
+        plain = step(mx, d)
+        with mjx_tree.use(model, "interpret"):
+            kernel = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
+            text, out = kernel.lower(mx, d).as_text(), kernel(mx, d)
+    assert "cholesky" not in text and "triangular_solve" not in text
+    for name in ("qpos", "qvel", "qacc"):
+        np.testing.assert_allclose(getattr(out, name), getattr(plain, name), rtol=1e-3, atol=1e-4, err_msg=name)
+    with pytest.raises(ValueError, match="form must be one of"):
+        with mjx_tree.use(model, "cuda"):
+            pass
+
+
+def test_the_kernels_lower_for_a_gpu_as_the_custom_call_sim_keeps():
+    """Lowered for CUDA (no GPU needed), the kernels are Triton custom calls of the target
+    sim._kept_program lets jax.export keep, and only that lets it export them."""
+    from jax import export
+
+    from foothold import sim
+
+    kernels = mjx_tree.kernels(tuple(_stance_model().dof_parentid))
+    program = jax.jit(jax.vmap(lambda a, b: kernels.solve(kernels.factor(a), b)))
+    args = (jnp.zeros((64, 24, 24)), jnp.zeros((64, 24)))
+    text = program.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count(f"@{sim.TRITON_CUSTOM_CALL}") == 2 and "cholesky" not in text
+    with pytest.raises(ValueError, match="custom calls whose targets have no compatibility guarantees"):
+        export.export(program, platforms=("cuda",))(*args)
+    kept = export.export(program, platforms=("cuda",),
+                         disabled_checks=[export.DisabledSafetyCheck.custom_call(sim.TRITON_CUSTOM_CALL)])(*args)
+    assert export.deserialize(kept.serialize()).platforms == ("cuda",)

@@ -796,6 +796,7 @@ def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, con
 
 
 PROGRAMS_FOLDER = "foothold-programs"  # inside the persistent compilation cache's folder
+TRITON_CUSTOM_CALL = "__gpu$xla.gpu.triton"  # the target of a Pallas kernel compiled by Triton (mjx_tree)
 
 
 def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjModel, mesh):
@@ -810,7 +811,8 @@ def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjMode
     trace gives (the cold process compiles the same module), so the persistent cache serves
     it and its bits are the same. Without the cache (``FOOTHOLD_JAX_CACHE=off``) nothing is
     kept; a file that cannot be read or written is traced again, and a program that
-    ``jax.export`` refuses is used as traced."""
+    ``jax.export`` refuses is used as traced. Pallas' Triton kernels (``SimConfig.mjx_tree``
+    on a GPU) are kept: their custom calls are stable within the jaxlib release the digest holds."""
     import hashlib
 
     import jax
@@ -840,7 +842,10 @@ def _kept_program(trace: Callable, specs, signature: tuple, model: mujoco.MjMode
     except Exception:  # noqa: BLE001 - absent, partial or from another jax: trace again
         program = trace()
         try:
-            exported = export.export(program)(*specs)
+            # mjx_tree's Pallas kernels are Triton custom calls with no compatibility guarantee
+            # across jaxlib releases; the digest holds the jaxlib release, so they are kept too
+            triton = export.DisabledSafetyCheck.custom_call(TRITON_CUSTOM_CALL)
+            exported = export.export(program, disabled_checks=[triton])(*specs)
         except Exception:  # noqa: BLE001 - a program jax.export refuses (a custom call...): not kept
             return program
         try:
