@@ -20,9 +20,11 @@ length, their updates of the trunk are summed, and the trunk goes last (:class:`
 factor is stored in the ``(nv, nv)`` array that MJX keeps its Cholesky factor in
 (``Data.qLD``): ``D`` on the diagonal, ``L[k, i]`` at ``(k, i)`` for each ancestor ``i`` of
 ``k``, zeros elsewhere; only :func:`solve` reads it. (Unrolled entry by entry, the same
-factorisation ran faster on a GPU but made XLA compile for a minute; physics.md §6.)
+factorisation ran faster on a GPU but made XLA compile for a minute; physics.md §6.) On a GPU
+:func:`kernels` computes the same factor and solve as one Pallas (Triton) kernel each.
 
-:func:`use` swaps both in for ``jax.scipy.linalg.cho_factor`` and ``cho_solve`` as MJX's
+:func:`use` swaps them (the kernels on a GPU, the XLA form elsewhere) in for
+``jax.scipy.linalg.cho_factor`` and ``cho_solve`` as MJX's
 ``smooth``, ``forward`` and ``solver`` modules see them, for one model, in the thread inside a
 ``with`` block (as ``mjx_gathers.use`` does for the tree sums): trace inside the block; a
 compiled program keeps them. :func:`check_model` refuses a model with a constraint that may

@@ -89,7 +89,7 @@ class SimConfig:
     mjx_contacts: int = 4  # contacts per foot in MJX-JAX (4 or 2, foothold.mjx_collision); C: its own
     mjx_collider: str = "prisms"  # MJX-JAX sphere-hfield test: "prisms" (MJX's, fixed) or "surface"
     mjx_gathers: bool = False  # MJX-JAX tree sums and hinge quaternions without scatters (foothold.mjx_gathers)
-    mjx_tree: bool = False  # MJX-JAX dense factorisations as MuJoCo's tree-sparse LDL' (foothold.mjx_tree)
+    mjx_tree: bool = False  # MJX-JAX dense factorisations as MuJoCo's tree-sparse LDL' (foothold.mjx_tree; Pallas kernels on a GPU)
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
