@@ -235,9 +235,10 @@ def solve(f, b, tree: Tree):
 # compiles for a minute (physics.md §6). The kernels below are the factor and the solve as one
 # Triton kernel each: one world per GPU thread, the factor's entries in registers, mj_factorM's
 # and mj_solveLD's loops unrolled at trace time over the tree's pattern, and the chains of a
-# group eliminated side by side as the columns of small tensors (runs of a power of two of
-# chains whose dofs step evenly: the hexapod's six legs are a run of four and one of two), so
-# that the unrolled program, and Triton's compile, stay small. MJX's step is traced per world
+# group eliminated side by side in small tensors (runs of a power of two of chains whose dofs
+# step evenly: the hexapod's six legs are a run of four and one of two), so that the unrolled
+# program, and Triton's compile, stay small. The kernels read and write each entry of the
+# batch's matrices as a row over the worlds, so that a program's load is one coalesced read. MJX's step is traced per world
 # and batched by ``vmap``; a custom batching rule hands the whole batch to one launch. Off the
 # GPU they run in Pallas' interpreter (for the tests), and :func:`use` keeps the XLA form there.
 
