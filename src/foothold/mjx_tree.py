@@ -238,9 +238,10 @@ def solve(f, b, tree: Tree):
 # group eliminated side by side in small tensors (runs of a power of two of chains whose dofs
 # step evenly: the hexapod's six legs are a run of four and one of two), so that the unrolled
 # program, and Triton's compile, stay small. The kernels read and write each entry of the
-# batch's matrices as a row over the worlds, so that a program's load is one coalesced read. MJX's step is traced per world
-# and batched by ``vmap``; a custom batching rule hands the whole batch to one launch. Off the
-# GPU they run in Pallas' interpreter (for the tests), and :func:`use` keeps the XLA form there.
+# batch's matrices as a row over the worlds, so that a program's load is one coalesced read.
+# MJX's step is traced per world and batched by ``vmap``; a custom batching rule hands the
+# whole batch to one launch. Off the GPU they run in Pallas' interpreter (for the tests), and
+# :func:`use` keeps the XLA form there.
 
 KERNEL_WARPS = 1  # warps of a Triton program: 32 worlds each (physics.md §6)
 
@@ -277,6 +278,15 @@ def _entries(ref, rows, nv: int, run: _Run, k: int, i: int, col_step: int):
     return ref.at[pl.ds(run.dofs[k] * nv + i, run.size, run.step * nv + col_step), rows]
 
 
+def _run_views(ref, rows, nv: int, trunk: int, run: _Run):
+    """The views of a run's entries: ``x[r, i]`` its ``r``-th dofs' row at trunk column ``i``,
+    ``y[r, q]`` at its own ``q``-th dofs (``q <= r``)."""
+    n = len(run.dofs)
+    x = {(r, i): _entries(ref, rows, nv, run, r, i, 0) for r in range(n) for i in range(trunk)}
+    y = {(r, q): _entries(ref, rows, nv, run, r, run.dofs[q], run.step) for r in range(n) for q in range(r + 1)}
+    return x, y
+
+
 def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, block):
     from jax.experimental import pallas as pl
 
@@ -285,9 +295,7 @@ def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, block):
     tr = {(k, i): a_ref[k * nv + i, rows] for k in range(t) for i in range(k + 1)}
     for run in runs:  # each chain eliminated into its trunk block, the chains of a run side by side
         n = len(run.dofs)
-        x = {(r, i): _entries(a_ref, rows, nv, run, r, i, 0)[...] for r in range(n) for i in range(t)}
-        y = {(r, q): _entries(a_ref, rows, nv, run, r, run.dofs[q], run.step)[...]
-             for r in range(n) for q in range(r + 1)}
+        x, y = ({key: view[...] for key, view in views.items()} for views in _run_views(a_ref, rows, nv, t, run))
         update = {}  # the chains' terms of the trunk block, summed over them at the end
         for r in reversed(range(n)):  # mj_factorM from the chain's tip
             inv_d = 1.0 / y[r, r]
@@ -306,10 +314,9 @@ def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, block):
                 x[r, i] = tmp
         for (i, j), term in update.items():
             tr[i, j] = tr[i, j] - jp.sum(term, axis=0)
-        for (r, i), v in x.items():
-            _entries(f_ref, rows, nv, run, r, i, 0)[...] = v
-        for (r, q), v in y.items():
-            _entries(f_ref, rows, nv, run, r, run.dofs[q], run.step)[...] = v
+        for values, views in zip((x, y), _run_views(f_ref, rows, nv, t, run)):
+            for key, view in views.items():
+                view[...] = values[key]
     for k in reversed(range(t)):  # the trunk, a chain from the root
         inv_d = 1.0 / tr[k, k]
         for i in reversed(range(k)):
@@ -330,11 +337,8 @@ def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, block):
     inv_dt = [1.0 / f_ref[k * nv + k, rows] for k in range(t)]
     chains = []
     for run in runs:
-        n = len(run.dofs)
-        lx = {(r, i): _entries(f_ref, rows, nv, run, r, i, 0)[...] for r in range(n) for i in range(t)}
-        ly = {(r, q): _entries(f_ref, rows, nv, run, r, run.dofs[q], run.step)[...]
-              for r in range(n) for q in range(r + 1)}
-        chains.append((run, lx, ly, [1.0 / ly[r, r] for r in range(n)]))
+        lx, ly = ({key: view[...] for key, view in views.items()} for views in _run_views(f_ref, rows, nv, t, run))
+        chains.append((run, lx, ly, [1.0 / ly[r, r] for r in range(len(run.dofs))]))
 
     def b_entries(ref, run, r, c):
         return ref.at[pl.ds(run.dofs[r] * n_cols + c, run.size, run.step * n_cols), rows]
@@ -404,13 +408,10 @@ def _launch(kernel, inputs, pads, out_rows: int, interpret: bool, zeroed: bool =
 
 class Kernels(NamedTuple):
     """The kernels of one tree: ``factor(a)`` and ``solve(f, b)`` as :func:`factor` and
-    :func:`solve` (per world; batched by ``vmap`` into one launch), and ``factor_batch`` /
-    ``solve_batch`` over a leading batch axis."""
+    :func:`solve`, per world; ``vmap`` batches each into one launch."""
 
     factor: object
     solve: object
-    factor_batch: object
-    solve_batch: object
 
 
 @functools.lru_cache(maxsize=None)
@@ -455,7 +456,7 @@ def kernels(parent: tuple[int, ...], interpret: bool = False) -> Kernels:
         f, b = (x if batched else jp.broadcast_to(x, (axis_size, *x.shape)) for x, batched in zip((f, b), in_batched))
         return solve_batch(f, b), True
 
-    return Kernels(factor_one, solve_one, factor_batch, solve_batch)
+    return Kernels(factor_one, solve_one)
 
 
 def check_model(model: mujoco.MjModel) -> None:
