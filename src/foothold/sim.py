@@ -90,6 +90,7 @@ class SimConfig:
     mjx_collider: str = "prisms"  # MJX-JAX sphere-hfield test: "prisms" (MJX's, fixed) or "surface"
     mjx_gathers: bool = False  # MJX-JAX tree sums and hinge quaternions without scatters (foothold.mjx_gathers)
     mjx_tree: bool = False  # MJX-JAX dense factorisations as MuJoCo's tree-sparse LDL' (foothold.mjx_tree; Pallas kernels on a GPU)
+    mjx_linesearch: bool = False  # MJX-JAX Newton line search as one Pallas kernel on a GPU (foothold.mjx_linesearch)
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
@@ -104,7 +105,7 @@ class SimConfig:
             raise ValueError(f"mjx_contacts must be 2 or 4, got {self.mjx_contacts}")
         if self.mjx_collider not in ("prisms", "surface"):
             raise ValueError(f"mjx_collider must be 'prisms' or 'surface', got {self.mjx_collider!r}")
-        for name in ("mjx_gathers", "mjx_tree"):
+        for name in ("mjx_gathers", "mjx_tree", "mjx_linesearch"):
             value = getattr(self, name)
             if isinstance(value, str) or value not in (True, False):
                 raise ValueError(f"{name} must be True or False (or 1 or 0), got {value!r}")
@@ -290,7 +291,7 @@ def simulate_async(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray,
         return PendingRecording(lambda: _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, bars=bars))
     return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl=_mjx_impl(backend),
                          contacts=config.mjx_contacts, collider=config.mjx_collider, gathers=config.mjx_gathers,
-                         tree=config.mjx_tree, bars=bars)
+                         tree=config.mjx_tree, linesearch=config.mjx_linesearch, bars=bars)
 
 
 def _checked_marks(marks, n_steps: int) -> tuple[int, ...]:
@@ -589,7 +590,7 @@ def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[
     traced = _futures.Future()
     built = _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, _mjx_impl(backend),
                                  config.mjx_contacts, config.mjx_collider, mesh, gathers=config.mjx_gathers,
-                                 tree=config.mjx_tree, traced=traced)
+                                 tree=config.mjx_tree, linesearch=config.mjx_linesearch, traced=traced)
     built.add_done_callback(  # in memory already, failed or dropped (cancel_pending_mjx)
         lambda done: _settle(traced, _futures.CancelledError() if done.cancelled() else done.exception()))
     return ProgramBuild(built, traced)
@@ -608,7 +609,7 @@ def _settle(future: _futures.Future, error: BaseException | None = None) -> None
 
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
                   collider: str = "prisms", gathers: bool = False, tree: bool = False,
-                  bars: bool = True) -> PendingRecording:
+                  linesearch: bool = False, bars: bool = True) -> PendingRecording:
     """Dispatches the batch in chunks over the batch mesh of every local device
     (``foothold.devices``): a chunk is ``devices.device_batch`` worlds per device (on XLA:CPU at
     most ``MJX_CPU_CHUNK[collider]``), the last one padded with copies of the last world so
@@ -628,7 +629,8 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
               for start in range(0, n_world, chunk)}
 
     def run() -> Recording:
-        runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh, gathers=gathers, tree=tree)
+        runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh, gathers=gathers, tree=tree,
+                             linesearch=linesearch)
         parts = []
         for start in _chunks(n_world, chunk, "MJX rollout", bars):
             out = runner(*placed.pop(start))  # the chunk's inputs are freed once it has run
@@ -666,7 +668,7 @@ _RUNNERS: dict = {}
 
 def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
                 collider: str = "prisms", mesh=None, *, gathers: bool = False, tree: bool = False,
-                traced: _futures.Future | None = None):
+                linesearch: bool = False, traced: _futures.Future | None = None):
     """Batched rollout for one (model, shape, collider, mesh) signature, traced and compiled
     once per process ahead of its first call (``jit(...).lower(...).compile()``, so that
     :func:`prepare_mjx` can build it before any input exists); its inputs and outputs are split
@@ -677,14 +679,15 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
     mesh = devices.batch_mesh() if mesh is None else mesh
     gathers = bool(gathers) and impl == "jax"  # MJX-Warp has its own kernels
-    tree = bool(tree) and impl == "jax"
-    key = (id(model), n_steps, marks, batch, impl, contacts, collider, gathers, tree, devices.mesh_key(mesh))
+    tree, linesearch = bool(tree) and impl == "jax", bool(linesearch) and impl == "jax"
+    key = (id(model), n_steps, marks, batch, impl, contacts, collider, gathers, tree, linesearch,
+           devices.mesh_key(mesh))
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
     import jax.numpy as jnp
 
-    from foothold import mjx_collision, mjx_gathers, mjx_tree
+    from foothold import mjx_collision, mjx_gathers, mjx_linesearch, mjx_tree
 
     if impl == "jax":
         mjx_collision.check_mjx()  # before any tracing: refuses an MJX whose private functions changed
@@ -693,12 +696,16 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     if tree:
         mjx_tree.check_mjx()
         mjx_tree.check_model(model)
+    if linesearch:
+        mjx_linesearch.check_mjx()
+        mjx_linesearch.check_model(model)
     sharding = devices.batch_sharding(mesh)
     shapes = ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))
     specs = [jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding) for shape in shapes]
     program = _kept_program(
-        lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, gathers, tree), specs,
-        ("rollout", n_steps, marks, batch, impl, contacts, collider, gathers) + (("tree",) if tree else ()),
+        lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, gathers, tree, linesearch),
+        specs, ("rollout", n_steps, marks, batch, impl, contacts, collider, gathers)
+        + (("tree",) if tree else ()) + (("linesearch",) if linesearch else ()),
         model, mesh)
     lowered = program.lower(*specs)
     if traced is not None:
@@ -713,14 +720,14 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
 
 def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, contacts: int, collider: str, mesh,
-                     gathers: bool = False, tree: bool = False):
+                     gathers: bool = False, tree: bool = False, linesearch: bool = False):
     """The jitted batched rollout of :func:`_mjx_runner` (a tuple of :class:`Recording`'s
     fields out), split over ``mesh``."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from foothold import devices, mjx_collision, mjx_gathers, mjx_tree
+    from foothold import devices, mjx_collision, mjx_gathers, mjx_linesearch, mjx_tree
 
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
@@ -789,7 +796,8 @@ def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, con
         # MJX reads its collider table while tracing: ours for this trace only, then MJX's again
         scope = mjx_collision.use(contacts, collider) if impl == "jax" else contextlib.nullcontext()
         # one Model whose hfield_data carries the batch axis; the rest is shared
-        with scope, mjx_gathers.use(gathers), mjx_tree.use(hot if tree else None):
+        with (scope, mjx_gathers.use(gathers), mjx_tree.use(hot if tree else None),
+              mjx_linesearch.use(hot if linesearch else None)):
             return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
     return devices.batch_map(run, mesh)  # each device rolls out its slice of the batch

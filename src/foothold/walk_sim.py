@@ -136,7 +136,7 @@ def _mjx_program(model, meta, batch, config, scorers, impl, mesh):
 def _build_mjx_program(model, meta, config, scorers, impl, mesh):
     from mujoco import mjx
 
-    from foothold import mjx_collision, mjx_gathers, mjx_tree
+    from foothold import mjx_collision, mjx_gathers, mjx_linesearch, mjx_tree
 
     cs, ticks, dt = config.gait.control_steps, config.ticks_per_step, config.dt
     hot = copy.copy(model)
@@ -198,7 +198,9 @@ def _build_mjx_program(model, meta, config, scorers, impl, mesh):
 
     def go(hfield_data, *args):
         tree = hot if config.sim.mjx_tree and impl == "jax" else None
-        with scope(), mjx_gathers.use(config.sim.mjx_gathers and impl == "jax"), mjx_tree.use(tree):  # read while tracing
+        linesearch = hot if config.sim.mjx_linesearch and impl == "jax" else None
+        with (scope(), mjx_gathers.use(config.sim.mjx_gathers and impl == "jax"), mjx_tree.use(tree),
+              mjx_linesearch.use(linesearch)):  # read while tracing
             return batched(mx.replace(hfield_data=hfield_data), *args)
 
     return devices.batch_map(go, mesh)
