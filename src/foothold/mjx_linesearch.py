@@ -4,15 +4,14 @@ Each of the Newton solver's iterations (``solver.solve``'s loop) searches along 
 with ``solver._linesearch``: MJX evaluates the constraint cost's quadratic pieces at three
 points per step of the search (``_LSPoint.create``), keeps a bracket, and runs
 ``ls_iterations`` steps as a ``lax.scan`` of ``lax.cond``s, which ``vmap`` turns into selects.
-On a GPU that is a loop of about eleven small kernels a step, 548 launches per 2 ms step of
-16,384 worlds on one H100 and 12.6 % of the device's time (physics.md §6,
-``benchmarks/gpu_step_profile.py``).
+On a GPU that is a loop of small kernels, about half of a step's launches and an eighth of the
+device's time (physics.md §6, ``benchmarks/gpu_step_profile.py``).
 
 :func:`search` is that search for rows that are all non-negative (contacts' pyramid facets,
 joint limits) written once over arrays whose first axis is the constraint rows: traced per
 world it is the XLA form, and inside :func:`kernels`' Triton kernel it runs on a block of
-``(rows, 32 worlds)``, one GPU thread per world, the whole search (the first point, the
-bracket, every step) in registers. The inputs MJX's search starts from (``J v``, ``M v``, the
+``(rows, 32 worlds)`` per warp, the whole search (the first point, the bracket, every step)
+in registers. The inputs MJX's search starts from (``J v``, ``M v``, the
 Gauss quadratic, the tolerance) are computed as MJX computes them, and the step it returns is
 applied as MJX applies it; only the search's own sums run in another order, so the results
 differ from MJX's by round-off.
@@ -142,7 +141,7 @@ def search(jaref, jv, efc_d, quad_gauss, gtol, ls_iterations: int):
     return jp.where(lo.cost < hi.cost, lo.alpha, hi.alpha), improved
 
 
-# The kernel reads a block of 32 worlds' rows, one world per GPU thread (a warp per program);
+# The kernel reads a block of 32 worlds' rows (a warp per program);
 # the batch is laid out as rows over the worlds (XLA transposes it), so a row of a program's
 # worlds is one coalesced load, as in mjx_tree's kernels.
 
