@@ -112,8 +112,7 @@ def main(argv=None) -> int:
               (sim.hfield_batch(batch.heights), plan.qpos0, np.zeros((n, model.nv)), plan.ctrl[:, :steps])]
     t = time.perf_counter()
     runner = sim._mjx_runner(model, steps, (steps - 1,), n, "jax", physics.mjx_contacts, physics.mjx_collider,
-                             gathers=physics.mjx_gathers, tree=physics.mjx_tree,
-                             linesearch=physics.mjx_linesearch)
+                             swaps=sim.MjxSwaps.of(physics, "jax"))
     build = time.perf_counter() - t
 
     def run():

@@ -43,7 +43,7 @@ def main():
     report = {"jax": jax.__version__}
     for gathers in (False, True):
         program = sim._rollout_program(model, n_steps, (n_steps - 1,), "jax", physics.mjx_contacts,
-                                       physics.mjx_collider, devices.batch_mesh(), gathers)
+                                       physics.mjx_collider, devices.batch_mesh(), sim.MjxSwaps(gathers=gathers))
         found = collections.Counter()
         walk(jax.make_jaxpr(program)(*specs).jaxpr, found)
         report[f"gathers={gathers}"] = {

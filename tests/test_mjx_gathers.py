@@ -95,7 +95,7 @@ def test_the_trials_rollout_leaves_a_deterministic_gpu_build_no_scatter_to_order
     specs = [jax.ShapeDtypeStruct((2, *shape), jnp.float32) for shape in
              ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))]
     program = sim._rollout_program(model, n_steps, (n_steps - 1,), "jax", physics.mjx_contacts,
-                                   physics.mjx_collider, devices.batch_mesh(), physics.mjx_gathers)
+                                   physics.mjx_collider, devices.batch_mesh(), sim.MjxSwaps(gathers=physics.mjx_gathers))
     scatters, not_unique = _scatter_ops(program, *specs)
     assert scatters > 0 and not_unique == 0
 

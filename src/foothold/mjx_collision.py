@@ -287,6 +287,21 @@ def changed(audited: dict[str, str], modules: dict | None = None) -> list[str]:
     return [f"{name} ({found[name]})" for name in sorted(audited) if found[name] != audited[name]]
 
 
+def audit(checked: list, audited: dict[str, str], modules: dict, replaces: str, advice: str) -> None:
+    """The check of a module that swaps parts of MJX (``mjx_gathers``, ``mjx_tree``,
+    ``mjx_linesearch``): raises :class:`MJXChangedError` naming each function of ``audited``
+    whose installed source is not the audited one, saying what the module ``replaces`` and
+    ``advice`` on what to check before updating its fingerprint. Runs once per process: a
+    successful check is appended to ``checked`` (the module's own list)."""
+    if checked:
+        return
+    moved = changed(audited, modules)
+    if moved:
+        raise MJXChangedError(f"{replaces} of mujoco-mjx {AUDITED_MJX}, in functions that changed: "
+                              + ", ".join(moved) + f". {advice}, then update AUDITED_FINGERPRINT.")
+    checked.append(True)
+
+
 def check_mjx() -> None:
     """Raises :class:`MJXChangedError` unless the installed mujoco-mjx is AUDITED_MJX with the
     audited source of every private function the colliders rely on (and MJX's own table entry

@@ -151,16 +151,10 @@ _CHECKED: list[bool] = []  # one successful check per process, before anything i
 def check_mjx() -> None:
     """Raises ``mjx_collision.MJXChangedError`` naming each replaced MJX function whose source
     is not the audited one."""
-    if _CHECKED:
-        return
-    changed = mjx_collision.changed(AUDITED_FINGERPRINT, _AUDITED_MODULES)
-    if changed:
-        raise mjx_collision.MJXChangedError(
-            "foothold.mjx_gathers replaces parts of mujoco-mjx " + mjx_collision.AUDITED_MJX + " that changed: "
-            + ", ".join(changed) + ". Check that scan.body_tree still sums "
-            "children into parents with jax.ops.segment_sum of static ids and that axis_angle_to_quat "
-            "still returns (cos, axis sin) of the half angle, then update AUDITED_FINGERPRINT.")
-    _CHECKED.append(True)
+    mjx_collision.audit(
+        _CHECKED, AUDITED_FINGERPRINT, _AUDITED_MODULES, "foothold.mjx_gathers replaces the tree sums and quaternions",
+        "Check that scan.body_tree still sums children into parents with jax.ops.segment_sum of static ids "
+        "and that axis_angle_to_quat still returns (cos, axis sin) of the half angle")
 
 
 @contextlib.contextmanager

@@ -220,16 +220,9 @@ _CHECKED: list[bool] = []  # one successful check per process
 def check_mjx() -> None:
     """Raises ``mjx_collision.MJXChangedError`` naming each MJX function of the search whose
     source is not the audited one."""
-    if _CHECKED:
-        return
-    changed = mjx_collision.changed(AUDITED_FINGERPRINT, _AUDITED_MODULES)
-    if changed:
-        raise mjx_collision.MJXChangedError(
-            "foothold.mjx_linesearch replaces the line search of mujoco-mjx " + mjx_collision.AUDITED_MJX
-            + ", and these functions changed: " + ", ".join(changed)
-            + ". Check that foothold.mjx_linesearch.search still computes what _linesearch does for "
-            "pyramidal rows, then update AUDITED_FINGERPRINT.")
-    _CHECKED.append(True)
+    mjx_collision.audit(
+        _CHECKED, AUDITED_FINGERPRINT, _AUDITED_MODULES, "foothold.mjx_linesearch replaces the line search",
+        "Check that foothold.mjx_linesearch.search still computes what _linesearch does for pyramidal rows")
 
 
 _LOCK = threading.RLock()  # one patching block at a time: the patched name is a module global

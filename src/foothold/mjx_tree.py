@@ -506,17 +506,10 @@ _CHECKED: list[bool] = []  # one successful check per process, before anything i
 def check_mjx() -> None:
     """Raises ``mjx_collision.MJXChangedError`` naming each MJX function around the replaced
     factorisations whose source is not the audited one."""
-    if _CHECKED:
-        return
-    changed = mjx_collision.changed(AUDITED_FINGERPRINT, _AUDITED_MODULES)
-    if changed:
-        raise mjx_collision.MJXChangedError(
-            "foothold.mjx_tree replaces the factorisations of mujoco-mjx " + mjx_collision.AUDITED_MJX
-            + " in functions that changed: " + ", ".join(changed)
-            + ". Check that each still factorises a dense (nv, nv) inertia-like matrix with "
-            "jax.scipy.linalg.cho_factor and uses the factor only through cho_solve, then update "
-            "AUDITED_FINGERPRINT.")
-    _CHECKED.append(True)
+    mjx_collision.audit(
+        _CHECKED, AUDITED_FINGERPRINT, _AUDITED_MODULES, "foothold.mjx_tree replaces the factorisations",
+        "Check that each still factorises a dense (nv, nv) inertia-like matrix with "
+        "jax.scipy.linalg.cho_factor and uses the factor only through cho_solve")
 
 
 _LOCK = threading.RLock()  # one patching block at a time: the patched names are module globals

@@ -114,6 +114,46 @@ class SimConfig:
             raise ValueError(f"solref time constant {self.solref[0]} s is below 2 dt = {2 * self.dt} s")
 
 
+class MjxSwaps(NamedTuple):
+    """Which of foothold's replacements for parts of MJX-JAX a program is traced with
+    (:mod:`foothold.mjx_gathers`, :mod:`foothold.mjx_tree`, :mod:`foothold.mjx_linesearch`):
+    what sweeps and walks build from a :class:`SimConfig` with :meth:`of`, check with
+    :meth:`check` before tracing, and trace inside :meth:`use`."""
+
+    gathers: bool = False
+    tree: bool = False
+    linesearch: bool = False
+
+    @classmethod
+    def of(cls, config: SimConfig, impl: str) -> MjxSwaps:
+        """The swaps ``config`` asks for under MJX ``impl``: none for MJX-Warp (its own kernels)."""
+        if impl != "jax":
+            return cls()
+        return cls(config.mjx_gathers, config.mjx_tree, config.mjx_linesearch)
+
+    def check(self, model: mujoco.MjModel) -> None:
+        """Refuses, before anything is traced, an installed MJX whose swapped functions changed
+        (``mjx_collision.MJXChangedError``) and a ``model`` a swap does not treat."""
+        from foothold import mjx_gathers, mjx_linesearch, mjx_tree
+
+        if self.gathers:
+            mjx_gathers.check_mjx()
+        for on, module in ((self.tree, mjx_tree), (self.linesearch, mjx_linesearch)):
+            if on:
+                module.check_mjx()
+                module.check_model(model)
+
+    @contextlib.contextmanager
+    def use(self, model: mujoco.MjModel):
+        """Inside the block (in its thread), MJX is traced with the swaps that are on, for
+        ``model`` (the model MJX was given); MJX's own functions are back when it ends."""
+        from foothold import mjx_gathers, mjx_linesearch, mjx_tree
+
+        with (mjx_gathers.use(self.gathers), mjx_tree.use(model if self.tree else None),
+              mjx_linesearch.use(model if self.linesearch else None)):
+            yield
+
+
 class Recording(NamedTuple):
     """What a batched rollout returns (B worlds, M marked steps)."""
 
@@ -290,8 +330,8 @@ def simulate_async(model: mujoco.MjModel, hfield: np.ndarray, qpos0: np.ndarray,
     if backend == "c":  # run when its result is asked for: the caller's host work comes first
         return PendingRecording(lambda: _simulate_c(model, hfield, qpos0, qvel0, ctrl, marks, bars=bars))
     return _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl=_mjx_impl(backend),
-                         contacts=config.mjx_contacts, collider=config.mjx_collider, gathers=config.mjx_gathers,
-                         tree=config.mjx_tree, linesearch=config.mjx_linesearch, bars=bars)
+                         contacts=config.mjx_contacts, collider=config.mjx_collider,
+                         swaps=MjxSwaps.of(config, _mjx_impl(backend)), bars=bars)
 
 
 def _checked_marks(marks, n_steps: int) -> tuple[int, ...]:
@@ -589,8 +629,8 @@ def prepare_mjx(model: mujoco.MjModel, n_world: int, n_steps: int, marks: tuple[
     chunk = _mjx_chunk(n_world, config.mjx_collider, mesh)
     traced = _futures.Future()
     built = _mjx_thread().submit(_mjx_runner, model, int(n_steps), marks, chunk, _mjx_impl(backend),
-                                 config.mjx_contacts, config.mjx_collider, mesh, gathers=config.mjx_gathers,
-                                 tree=config.mjx_tree, linesearch=config.mjx_linesearch, traced=traced)
+                                 config.mjx_contacts, config.mjx_collider, mesh,
+                                 swaps=MjxSwaps.of(config, _mjx_impl(backend)), traced=traced)
     built.add_done_callback(  # in memory already, failed or dropped (cancel_pending_mjx)
         lambda done: _settle(traced, _futures.CancelledError() if done.cancelled() else done.exception()))
     return ProgramBuild(built, traced)
@@ -608,8 +648,7 @@ def _settle(future: _futures.Future, error: BaseException | None = None) -> None
 
 
 def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts: int = 4,
-                  collider: str = "prisms", gathers: bool = False, tree: bool = False,
-                  linesearch: bool = False, bars: bool = True) -> PendingRecording:
+                  collider: str = "prisms", swaps: MjxSwaps = MjxSwaps(), bars: bool = True) -> PendingRecording:
     """Dispatches the batch in chunks over the batch mesh of every local device
     (``foothold.devices``): a chunk is ``devices.device_batch`` worlds per device (on XLA:CPU at
     most ``MJX_CPU_CHUNK[collider]``), the last one padded with copies of the last world so
@@ -629,8 +668,7 @@ def _simulate_mjx(model, hfield, qpos0, qvel0, ctrl, marks, impl: str, contacts:
               for start in range(0, n_world, chunk)}
 
     def run() -> Recording:
-        runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh, gathers=gathers, tree=tree,
-                             linesearch=linesearch)
+        runner = _mjx_runner(model, n_steps, marks, chunk, impl, contacts, collider, mesh, swaps=swaps)
         parts = []
         for start in _chunks(n_world, chunk, "MJX rollout", bars):
             out = runner(*placed.pop(start))  # the chunk's inputs are freed once it has run
@@ -667,8 +705,8 @@ _RUNNERS: dict = {}
 
 
 def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: str, contacts: int = 4,
-                collider: str = "prisms", mesh=None, *, gathers: bool = False, tree: bool = False,
-                linesearch: bool = False, traced: _futures.Future | None = None):
+                collider: str = "prisms", mesh=None, *, swaps: MjxSwaps = MjxSwaps(),
+                traced: _futures.Future | None = None):
     """Batched rollout for one (model, shape, collider, mesh) signature, traced and compiled
     once per process ahead of its first call (``jit(...).lower(...).compile()``, so that
     :func:`prepare_mjx` can build it before any input exists); its inputs and outputs are split
@@ -678,35 +716,24 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     from foothold import devices
 
     mesh = devices.batch_mesh() if mesh is None else mesh
-    gathers = bool(gathers) and impl == "jax"  # MJX-Warp has its own kernels
-    tree, linesearch = bool(tree) and impl == "jax", bool(linesearch) and impl == "jax"
-    key = (id(model), n_steps, marks, batch, impl, contacts, collider, gathers, tree, linesearch,
-           devices.mesh_key(mesh))
+    swaps = MjxSwaps(*map(bool, swaps)) if impl == "jax" else MjxSwaps()  # MJX-Warp has its own kernels
+    key = (id(model), n_steps, marks, batch, impl, contacts, collider, swaps, devices.mesh_key(mesh))
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
     import jax.numpy as jnp
 
-    from foothold import mjx_collision, mjx_gathers, mjx_linesearch, mjx_tree
+    from foothold import mjx_collision
 
     if impl == "jax":
         mjx_collision.check_mjx()  # before any tracing: refuses an MJX whose private functions changed
-    if gathers:
-        mjx_gathers.check_mjx()
-    if tree:
-        mjx_tree.check_mjx()
-        mjx_tree.check_model(model)
-    if linesearch:
-        mjx_linesearch.check_mjx()
-        mjx_linesearch.check_model(model)
+    swaps.check(model)
     sharding = devices.batch_sharding(mesh)
     shapes = ((model.nhfielddata,), (model.nq,), (model.nv,), (n_steps, model.nu))
     specs = [jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding) for shape in shapes]
     program = _kept_program(
-        lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, gathers, tree, linesearch),
-        specs, ("rollout", n_steps, marks, batch, impl, contacts, collider, gathers)
-        + (("tree",) if tree else ()) + (("linesearch",) if linesearch else ()),
-        model, mesh)
+        lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, swaps),
+        specs, ("rollout", n_steps, marks, batch, impl, contacts, collider, swaps), model, mesh)
     lowered = program.lower(*specs)
     if traced is not None:
         _settle(traced)
@@ -720,14 +747,14 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
 
 def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, contacts: int, collider: str, mesh,
-                     gathers: bool = False, tree: bool = False, linesearch: bool = False):
+                     swaps: MjxSwaps = MjxSwaps()):
     """The jitted batched rollout of :func:`_mjx_runner` (a tuple of :class:`Recording`'s
     fields out), split over ``mesh``."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from foothold import devices, mjx_collision, mjx_gathers, mjx_linesearch, mjx_tree
+    from foothold import devices, mjx_collision
 
     hot = _copy_model(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR  # feet come from site_xpos
@@ -796,8 +823,7 @@ def _rollout_program(model, n_steps: int, marks: tuple[int, ...], impl: str, con
         # MJX reads its collider table while tracing: ours for this trace only, then MJX's again
         scope = mjx_collision.use(contacts, collider) if impl == "jax" else contextlib.nullcontext()
         # one Model whose hfield_data carries the batch axis; the rest is shared
-        with (scope, mjx_gathers.use(gathers), mjx_tree.use(hot if tree else None),
-              mjx_linesearch.use(hot if linesearch else None)):
+        with scope, swaps.use(hot):
             return batched(mx.replace(hfield_data=hfield_data), qpos0, qvel0, ctrl)
 
     return devices.batch_map(run, mesh)  # each device rolls out its slice of the batch

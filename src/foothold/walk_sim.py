@@ -136,13 +136,15 @@ def _mjx_program(model, meta, batch, config, scorers, impl, mesh):
 def _build_mjx_program(model, meta, config, scorers, impl, mesh):
     from mujoco import mjx
 
-    from foothold import mjx_collision, mjx_gathers, mjx_linesearch, mjx_tree
+    from foothold import mjx_collision
 
     cs, ticks, dt = config.gait.control_steps, config.ticks_per_step, config.dt
     hot = copy.copy(model)
     hot.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
     if impl == "jax":
         mjx_collision.check_mjx()
+    swaps = sim.MjxSwaps.of(config.sim, impl)
+    swaps.check(model)
     mx = mjx.put_model(hot, impl=impl)
     sites = jnp.asarray(sim.foot_site_ids(model))
     tibias = jnp.asarray(model.site_bodyid[sim.foot_site_ids(model)])
@@ -197,10 +199,7 @@ def _build_mjx_program(model, meta, config, scorers, impl, mesh):
     batched = jax.vmap(one, in_axes=(in_axes, 0, 0, 0, 0, 0, 0))
 
     def go(hfield_data, *args):
-        tree = hot if config.sim.mjx_tree and impl == "jax" else None
-        linesearch = hot if config.sim.mjx_linesearch and impl == "jax" else None
-        with (scope(), mjx_gathers.use(config.sim.mjx_gathers and impl == "jax"), mjx_tree.use(tree),
-              mjx_linesearch.use(linesearch)):  # read while tracing
+        with scope(), swaps.use(hot):  # read while tracing
             return batched(mx.replace(hfield_data=hfield_data), *args)
 
     return devices.batch_map(go, mesh)
