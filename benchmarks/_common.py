@@ -44,6 +44,31 @@ def array_digest(*arrays) -> str:
     return digest.hexdigest()[:16]
 
 
+def time_program(program, args, rounds: int, calls: int = 5):
+    """Times the jitted ``program`` on ``args`` as the microbenchmarks do: lowering and
+    compiling apart, then a first call (its output is returned) and ``calls`` more, of which
+    the fastest, divided by the ``rounds`` a call runs, is the time per round. Returns
+    ``({"lower_s", "compile_s", "per_round_us"}, output)``."""
+    import time
+
+    import jax
+
+    t = time.perf_counter()
+    lowered = program.lower(*args)
+    lower_s = time.perf_counter() - t
+    run = lowered.compile()
+    compile_s = time.perf_counter() - t - lower_s
+    output = jax.block_until_ready(run(*args))
+    times = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        jax.block_until_ready(run(*args))
+        times.append(time.perf_counter() - t)
+    timing = {"lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2),
+              "per_round_us": round(min(times) / rounds * 1e6, 1)}
+    return timing, output
+
+
 def write_acceptance(report: dict, name: str, out=None, *, meta_key: str = "metadata") -> Path:
     """Writes ``report`` to ``out`` (default ``benchmarks/acceptance/<name>.json``), prints it
     without its run metadata (``meta_key``) and says where it went."""

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
@@ -25,6 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from _common import time_program  # noqa: E402
 from foothold import mjx_tree, trials  # noqa: E402
 
 
@@ -80,19 +80,9 @@ def main(argv=None) -> int:
            "pattern_entries": int(len(ks))}
     results = {}
     for name, fn in (("gemm", gemm), ("reduce", reduce), ("tree_entries", tree_entries)):
-        t = time.perf_counter()
-        lowered = program(fn).lower(j, d)
-        lower_s = time.perf_counter() - t
-        run = lowered.compile()
-        compile_s = time.perf_counter() - t - lower_s
-        results[name] = jax.block_until_ready(run(j, d))
-        times = []
-        for _ in range(5):
-            t = time.perf_counter()
-            jax.block_until_ready(run(j, d))
-            times.append(time.perf_counter() - t)
-        out[name] = {"lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2),
-                     "per_hessian_us": round(min(times) / rounds * 1e6, 1)}
+        timing, results[name] = time_program(program(fn), (j, d), rounds)
+        out[name] = {"lower_s": timing["lower_s"], "compile_s": timing["compile_s"],
+                     "per_hessian_us": timing["per_round_us"]}
         if name != "gemm":
             scale = float(jnp.max(jnp.abs(results["gemm"])))
             out[name]["max_rel_difference"] = float(jnp.max(jnp.abs(results["gemm"] - results[name]))) / scale

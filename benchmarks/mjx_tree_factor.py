@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
@@ -24,6 +23,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from _common import time_program  # noqa: E402
 from foothold import mjx_tree, trials  # noqa: E402
 
 
@@ -76,19 +76,9 @@ def main(argv=None) -> int:
             continue
         if warps is not None:
             mjx_tree.KERNEL_WARPS = warps  # read while tracing
-        t = time.perf_counter()
-        lowered = program(fn).lower(a, b)
-        lower_s = time.perf_counter() - t
-        run = lowered.compile()
-        compile_s = time.perf_counter() - t - lower_s
-        results[name] = jax.block_until_ready(run(a, b))
-        times = []
-        for _ in range(5):
-            t = time.perf_counter()
-            jax.block_until_ready(run(a, b))
-            times.append(time.perf_counter() - t)
-        out[name] = {"lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2),
-                     "per_factor_solve_us": round(min(times) / rounds * 1e6, 1)}
+        timing, results[name] = time_program(program(fn), (a, b), rounds)
+        out[name] = {"lower_s": timing["lower_s"], "compile_s": timing["compile_s"],
+                     "per_factor_solve_us": timing["per_round_us"]}
         if "cho" in results and name != "cho":
             out[name]["max_abs_difference"] = float(jnp.max(jnp.abs(results["cho"] - results[name])))
         print(name, json.dumps(out[name]), file=sys.stderr, flush=True)

@@ -118,6 +118,33 @@ def test_bench_command_writes_records_of_a_stage(tmp_path, capsys):
     assert jit["extra"]["host_cpu"] == runs.cpu_model() and runs.cpu_model()  # hosts of one kind differ
 
 
+def test_walk_stage_walks_with_the_overrides_physics(monkeypatch):
+    """--set's physics fields (mjx_tree=1...) reach the walks' SimConfig on both backends and
+    the records; its trial fields, which no walk has, are left out of both."""
+    import types
+
+    from foothold import walk, walk_sim
+
+    seen = []
+
+    def run(batch, config, scorers, progress=True):
+        seen.append(config)
+        return types.SimpleNamespace(env_steps=1000)
+
+    monkeypatch.setattr(walk_sim, "run", run)
+    options = bench.BenchOptions(quick=True, overrides={"mjx_tree": True, "iterations": 20, "lift_s": 0.2})
+    timings = bench_stages.walk(options)
+    assert [t.name for t in timings] == ["walk_c", "walk_mjx"]
+    assert {c.backend for c in seen} == {"c", "mjx"}
+    default = walk.WalkConfig().sim
+    for config in seen:
+        assert config.sim.mjx_tree and config.sim.iterations == 20
+        assert config.sim.dt == default.dt and config.sim.joint_limits == default.joint_limits
+    assert all(t.overrides == {"mjx_tree": True, "iterations": 20} for t in timings)
+    bare = bench_stages.walk(bench.BenchOptions(quick=True))
+    assert all(t.overrides == {} for t in bare) and seen[-1].sim == default
+
+
 def test_bench_command_refuses_bad_flags_before_any_work(tmp_path, capsys):
     assert cli.main(["bench", "--batch", "0", "--stage", "trials_c", "--out-dir", str(tmp_path)]) == 2
     assert "--batch" in capsys.readouterr().err

@@ -88,3 +88,22 @@ def test_array_digest_is_the_bytes_in_order(bench_common):
     flipped = a.copy()
     flipped.view(np.uint32)[0, 0] ^= 1
     assert bench_common.array_digest(flipped, b) != want
+
+
+def test_time_program_times_the_compiled_call_apart_from_compiling(bench_common):
+    """time_program: lowering and compiling timed apart, the first call's output returned, and
+    the fastest of the later calls divided by the rounds one call runs."""
+    import jax
+    import jax.numpy as jnp
+
+    calls = []
+
+    def fn(x):
+        jax.debug.callback(lambda: calls.append(1))
+        return jax.lax.scan(lambda c, _: (c * 2.0, None), x, None, 3)[0]
+
+    timing, out = bench_common.time_program(jax.jit(fn), (jnp.ones(4),), rounds=3, calls=4)
+    np.testing.assert_array_equal(np.asarray(out), 8.0 * np.ones(4))
+    assert len(calls) == 5  # the first call and four timed ones, each run once
+    assert set(timing) == {"lower_s", "compile_s", "per_round_us"}
+    assert timing["lower_s"] >= 0 and timing["compile_s"] >= 0 and timing["per_round_us"] > 0

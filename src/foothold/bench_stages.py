@@ -19,6 +19,7 @@ asked for by name only).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import statistics
 import subprocess
@@ -442,14 +443,19 @@ def scorer(options: BenchOptions) -> list:
 # --- walking -------------------------------------------------------------------------------
 
 def walk(options: BenchOptions) -> list:
-    from foothold import gait, walk as walking, walk_sim
+    from foothold import gait, sim, walk as walking, walk_sim
     from foothold.terrain import rough_terrain
 
     steps, walkers = (4, 2) if options.quick else (20, 6)
+    # the overrides' physics fields (--set mjx_tree=1...) change the walk's SimConfig; its
+    # trial fields do not apply to a walk
+    physics_fields = {f.name for f in dataclasses.fields(sim.SimConfig)}
+    overrides = {k: v for k, v in options.overrides.items() if k in physics_fields}
+    physics = dataclasses.replace(walking.WalkConfig().sim, **overrides)
     terrain = walking.prepare_terrain(rough_terrain(seed=5, size=(1.6, 1.6)))
     out = []
     for backend in ("c", "mjx"):
-        config = walking.WalkConfig(steps=steps, path="straight", backend=backend)
+        config = walking.WalkConfig(steps=steps, path="straight", backend=backend, sim=physics)
         cmds = gait.commands(config.path, config.steps, config.gait)
         starts = np.tile([-0.5 * steps * config.gait.step_length, 0.0, 0.0], (walkers, 1))
         starts[:, 1] = np.linspace(-0.05, 0.05, walkers)
@@ -459,7 +465,7 @@ def walk(options: BenchOptions) -> list:
         kind = _host() if backend == "c" else _accelerator()
         n_dev = 1 if backend == "c" else devices.batch_mesh().size
         out.append(Timing(f"walk_{backend}", kind, walkers, _compile(first, run_s), run_s, walks.env_steps / run_s,
-                          "env-steps/s", config, {}, n_dev, {"steps": steps, "env_steps": walks.env_steps}))
+                          "env-steps/s", config, overrides, n_dev, {"steps": steps, "env_steps": walks.env_steps}))
     return out
 
 

@@ -596,7 +596,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--out-dir", default=None, help="record folder (default: the checkout's benchmarks/results)")
     parser.add_argument("--batch", type=int, default=None, help="worlds per call of the trial stages")
     parser.add_argument("--set", default="", metavar="NAME=VALUE,...", type=_override_text, dest="overrides",
-                        help="TrialConfig overrides for the trial and sweep stages, e.g. iterations=5 (in the records)")
+                        help="TrialConfig overrides for the trial and sweep stages (their physics fields for the walk stage), "
+                             "e.g. iterations=5 (in the records)")
     parser.add_argument("--physics-only", action="store_true", help="trial stages: the physics alone")
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per measure (default: per stage)")
     parser.add_argument("--compile-cache", action="store_true",
