@@ -287,6 +287,42 @@ def _run_views(ref, rows, nv: int, trunk: int, run: _Run):
     return x, y
 
 
+def _eliminate_run(x, y, n: int, t: int) -> dict:
+    """Eliminates a run's chains (their entries ``x``, ``y`` as :func:`_run_views` names them,
+    each (chains, worlds)) in place, from their tips into their trunk block (``mj_factorM``),
+    and returns the chains' terms of the trunk block, each (chains, worlds): what
+    :func:`_eliminate_trunk` subtracts, summed over the chains."""
+    update = {}
+    for r in reversed(range(n)):  # mj_factorM from the chain's tip
+        inv_d = 1.0 / y[r, r]
+        for q in reversed(range(r)):
+            tmp = y[r, q] * inv_d
+            for q2 in range(q + 1):
+                y[q, q2] = y[q, q2] - tmp * y[r, q2]
+            for i in range(t):
+                x[q, i] = x[q, i] - tmp * x[r, i]
+            y[r, q] = tmp
+        for i in reversed(range(t)):
+            tmp = x[r, i] * inv_d
+            for j in range(i + 1):
+                term = tmp * x[r, j]
+                update[i, j] = update[i, j] + term if (i, j) in update else term
+            x[r, i] = tmp
+    return update
+
+
+def _eliminate_trunk(tr, t: int) -> None:
+    """Factorises the trunk block ``tr`` (entries ``(k, i)``, ``i <= k``) in place, once the
+    chains' terms are subtracted from it: the trunk is a chain from the root."""
+    for k in reversed(range(t)):
+        inv_d = 1.0 / tr[k, k]
+        for i in reversed(range(k)):
+            tmp = tr[k, i] * inv_d
+            for j in range(i + 1):
+                tr[i, j] = tr[i, j] - tmp * tr[k, j]
+            tr[k, i] = tmp
+
+
 def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, block):
     from jax.experimental import pallas as pl
 
@@ -294,38 +330,54 @@ def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, block):
     t = trunk
     tr = {(k, i): a_ref[k * nv + i, rows] for k in range(t) for i in range(k + 1)}
     for run in runs:  # each chain eliminated into its trunk block, the chains of a run side by side
-        n = len(run.dofs)
         x, y = ({key: view[...] for key, view in views.items()} for views in _run_views(a_ref, rows, nv, t, run))
-        update = {}  # the chains' terms of the trunk block, summed over them at the end
-        for r in reversed(range(n)):  # mj_factorM from the chain's tip
-            inv_d = 1.0 / y[r, r]
-            for q in reversed(range(r)):
-                tmp = y[r, q] * inv_d
-                for q2 in range(q + 1):
-                    y[q, q2] = y[q, q2] - tmp * y[r, q2]
-                for i in range(t):
-                    x[q, i] = x[q, i] - tmp * x[r, i]
-                y[r, q] = tmp
-            for i in reversed(range(t)):
-                tmp = x[r, i] * inv_d
-                for j in range(i + 1):
-                    term = tmp * x[r, j]
-                    update[i, j] = update[i, j] + term if (i, j) in update else term
-                x[r, i] = tmp
-        for (i, j), term in update.items():
+        for (i, j), term in _eliminate_run(x, y, len(run.dofs), t).items():
             tr[i, j] = tr[i, j] - jp.sum(term, axis=0)
         for values, views in zip((x, y), _run_views(f_ref, rows, nv, t, run)):
             for key, view in views.items():
                 view[...] = values[key]
-    for k in reversed(range(t)):  # the trunk, a chain from the root
-        inv_d = 1.0 / tr[k, k]
-        for i in reversed(range(k)):
-            tmp = tr[k, i] * inv_d
-            for j in range(i + 1):
-                tr[i, j] = tr[i, j] - tmp * tr[k, j]
-            tr[k, i] = tmp
+    _eliminate_trunk(tr, t)
     for (k, i), v in tr.items():  # f_ref is zero outside the pattern
         f_ref[k * nv + i, rows] = v
+
+
+def _solve_column(xt, load, store, lt, inv_dt, chains, t: int):
+    """``mj_solveLD`` of one column with the factor in registers: ``xt`` the column's trunk
+    entries (each (worlds,)), ``load(j)`` the entries (each (chains, worlds)) of the chains of
+    the ``j``-th run of ``chains`` (``(run, lx, ly, inv_d)``); ``lt`` and ``inv_dt`` the trunk's
+    factor. ``store(j, r, x)`` is given the ``r``-th dofs of the ``j``-th run's solution as each
+    is found; returns the trunk's."""
+    xs = []
+    for j, (run, lx, ly, _) in enumerate(chains):  # x <- inv(Lᵀ) x, from the chains' tips ...
+        n = len(run.dofs)
+        x = load(j)
+        pushed = [None] * t
+        for r in reversed(range(n)):
+            for q in range(r):
+                x[q] = x[q] - ly[r, q] * x[r]
+            for i in range(t):
+                term = lx[r, i] * x[r]
+                pushed[i] = term if pushed[i] is None else pushed[i] + term
+        for i in range(t):
+            xt[i] = xt[i] - jp.sum(pushed[i], axis=0)
+        xs.append(x)
+    for k in reversed(range(t)):  # ... and the trunk
+        for i in range(k):
+            xt[i] = xt[i] - lt[k, i] * xt[k]
+    xt = [v * d for v, d in zip(xt, inv_dt)]
+    for k in range(t):  # x <- inv(D) x, then inv(L) x from the root
+        for i in range(k):
+            xt[k] = xt[k] - lt[k, i] * xt[i]
+    for j, ((run, lx, ly, inv_d), x) in enumerate(zip(chains, xs)):
+        n = len(run.dofs)
+        x = [v * d for v, d in zip(x, inv_d)]
+        for r in range(n):
+            for i in range(t):
+                x[r] = x[r] - lx[r, i] * xt[i][None, :]
+            for q in range(r):
+                x[r] = x[r] - ly[r, q] * x[q]
+            store(j, r, x[r])
+    return xt
 
 
 def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, block):
@@ -343,38 +395,15 @@ def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, block):
     def b_entries(ref, run, r, c):
         return ref.at[pl.ds(run.dofs[r] * n_cols + c, run.size, run.step * n_cols), rows]
 
-    for c in range(n_cols):  # mj_solveLD, column by column of b
+    for c in range(n_cols):  # column by column of b
         xt = [b_ref[k * n_cols + c, rows] for k in range(t)]
-        xs = []
-        for run, lx, ly, _ in chains:  # x <- inv(Lᵀ) x, from the chains' tips ...
-            n = len(run.dofs)
-            x = [b_entries(b_ref, run, r, c)[...] for r in range(n)]
-            pushed = [None] * t
-            for r in reversed(range(n)):
-                for q in range(r):
-                    x[q] = x[q] - ly[r, q] * x[r]
-                for i in range(t):
-                    term = lx[r, i] * x[r]
-                    pushed[i] = term if pushed[i] is None else pushed[i] + term
-            for i in range(t):
-                xt[i] = xt[i] - jp.sum(pushed[i], axis=0)
-            xs.append(x)
-        for k in reversed(range(t)):  # ... and the trunk
-            for i in range(k):
-                xt[i] = xt[i] - lt[k, i] * xt[k]
-        xt = [v * d for v, d in zip(xt, inv_dt)]
-        for k in range(t):  # x <- inv(D) x, then inv(L) x from the root
-            for i in range(k):
-                xt[k] = xt[k] - lt[k, i] * xt[i]
-        for (run, lx, ly, inv_d), x in zip(chains, xs):
-            n = len(run.dofs)
-            x = [v * d for v, d in zip(x, inv_d)]
-            for r in range(n):
-                for i in range(t):
-                    x[r] = x[r] - lx[r, i] * xt[i][None, :]
-                for q in range(r):
-                    x[r] = x[r] - ly[r, q] * x[q]
-                b_entries(x_ref, run, r, c)[...] = x[r]
+        def load(j):
+            return [b_entries(b_ref, runs[j], r, c)[...] for r in range(len(runs[j].dofs))]
+
+        def store(j, r, value):
+            b_entries(x_ref, runs[j], r, c)[...] = value
+
+        xt = _solve_column(xt, load, store, lt, inv_dt, chains, t)
         for k in range(t):
             x_ref[k * n_cols + c, rows] = xt[k]
 

@@ -91,6 +91,7 @@ class SimConfig:
     mjx_gathers: bool = False  # MJX-JAX tree sums and hinge quaternions without scatters (foothold.mjx_gathers)
     mjx_tree: bool = False  # MJX-JAX dense factorisations as MuJoCo's tree-sparse LDL' (foothold.mjx_tree; Pallas kernels on a GPU)
     mjx_linesearch: bool = False  # MJX-JAX Newton line search as one Pallas kernel on a GPU (foothold.mjx_linesearch)
+    mjx_newton: bool = False  # MJX-JAX Newton direction (Hessian, factor, solve) as one Pallas kernel on a GPU (foothold.mjx_newton)
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and 0 < self.dt <= 0.01):
@@ -105,7 +106,7 @@ class SimConfig:
             raise ValueError(f"mjx_contacts must be 2 or 4, got {self.mjx_contacts}")
         if self.mjx_collider not in ("prisms", "surface"):
             raise ValueError(f"mjx_collider must be 'prisms' or 'surface', got {self.mjx_collider!r}")
-        for name in ("mjx_gathers", "mjx_tree", "mjx_linesearch"):
+        for name in ("mjx_gathers", "mjx_tree", "mjx_linesearch", "mjx_newton"):
             value = getattr(self, name)
             if isinstance(value, str) or value not in (True, False):
                 raise ValueError(f"{name} must be True or False (or 1 or 0), got {value!r}")
@@ -116,29 +117,31 @@ class SimConfig:
 
 class MjxSwaps(NamedTuple):
     """Which of foothold's replacements for parts of MJX-JAX a program is traced with
-    (:mod:`foothold.mjx_gathers`, :mod:`foothold.mjx_tree`, :mod:`foothold.mjx_linesearch`):
+    (:mod:`foothold.mjx_gathers`, :mod:`foothold.mjx_tree`, :mod:`foothold.mjx_linesearch`,
+    :mod:`foothold.mjx_newton`):
     what sweeps and walks build from a :class:`SimConfig` with :meth:`of`, check with
     :meth:`check` before tracing, and trace inside :meth:`use`."""
 
     gathers: bool = False
     tree: bool = False
     linesearch: bool = False
+    newton: bool = False
 
     @classmethod
     def of(cls, config: SimConfig, impl: str) -> MjxSwaps:
         """The swaps ``config`` asks for under MJX ``impl``: none for MJX-Warp (its own kernels)."""
         if impl != "jax":
             return cls()
-        return cls(config.mjx_gathers, config.mjx_tree, config.mjx_linesearch)
+        return cls(config.mjx_gathers, config.mjx_tree, config.mjx_linesearch, config.mjx_newton)
 
     def check(self, model: mujoco.MjModel) -> None:
         """Refuses, before anything is traced, an installed MJX whose swapped functions changed
         (``mjx_collision.MJXChangedError``) and a ``model`` a swap does not treat."""
-        from foothold import mjx_gathers, mjx_linesearch, mjx_tree
+        from foothold import mjx_gathers, mjx_linesearch, mjx_newton, mjx_tree
 
         if self.gathers:
             mjx_gathers.check_mjx()
-        for on, module in ((self.tree, mjx_tree), (self.linesearch, mjx_linesearch)):
+        for on, module in ((self.tree, mjx_tree), (self.linesearch, mjx_linesearch), (self.newton, mjx_newton)):
             if on:
                 module.check_mjx()
                 module.check_model(model)
@@ -147,10 +150,10 @@ class MjxSwaps(NamedTuple):
     def use(self, model: mujoco.MjModel):
         """Inside the block (in its thread), MJX is traced with the swaps that are on, for
         ``model`` (the model MJX was given); MJX's own functions are back when it ends."""
-        from foothold import mjx_gathers, mjx_linesearch, mjx_tree
+        from foothold import mjx_gathers, mjx_linesearch, mjx_newton, mjx_tree
 
         with (mjx_gathers.use(self.gathers), mjx_tree.use(model if self.tree else None),
-              mjx_linesearch.use(model if self.linesearch else None)):
+              mjx_linesearch.use(model if self.linesearch else None), mjx_newton.use(model if self.newton else None)):
             yield
 
 

@@ -1,0 +1,172 @@
+"""MJX's Newton direction as one kernel (foothold.mjx_newton)."""
+
+import threading
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from mujoco.mjx._src import solver
+
+from foothold import mjx_collision, mjx_newton, mjx_tree, sim, trials
+
+
+def _problem(tree: mjx_tree.Tree, n: int, nefc: int, seed: int = 0):
+    """``n`` worlds' Newton problems: M = Lᵀ diag L with L on the tree's pattern (MuJoCo's
+    factor order: M is on the pattern, positive definite), rows on the trunk and one chain
+    each, a quarter of them inactive."""
+    rng = np.random.default_rng(seed)
+    anc = mjx_tree.ancestors(tree.parent)
+    low = np.tile(np.eye(tree.nv), (n, 1, 1))
+    for k in range(tree.nv):
+        low[:, k, anc[k]] = rng.normal(0, 0.5, (n, len(anc[k])))
+    m = np.einsum("bik,bi,bij->bkj", low, rng.uniform(0.5, 2.0, (n, tree.nv)), low)
+    chains = [c for group in tree.groups for c in group]
+    j = np.zeros((n, nefc, tree.nv))
+    for r in range(nefc):
+        dofs = list(range(tree.trunk)) + list(chains[r * len(chains) // nefc])
+        j[:, r, dofs] = rng.normal(size=(n, len(dofs)))
+    w = rng.uniform(0, 2, (n, nefc)) * (rng.uniform(size=(n, nefc)) > 0.25)
+    g = rng.normal(size=(n, tree.nv))
+    return m, j, w, g
+
+
+@pytest.fixture(scope="module")
+def stance_tree():
+    model = trials.world_model(trials.TrialConfig(backend="mjx"))
+    return model, mjx_tree.tree_of(model.dof_parentid)
+
+
+def test_the_kernel_solves_the_newton_system(stance_tree):
+    """37 worlds (a partial last program) of the stance tree's 24 dofs and 48 rows, in Pallas'
+    interpreter: the direction solves (M + Jᵀ diag(w) J) x = grad to float32 round-off, as the
+    XLA form does; padding worlds stay finite and a world with no active row solves M x = grad."""
+    _, tree = stance_tree
+    m, j, w, g = _problem(tree, 37, 48)
+    w[0] = 0.0
+    ref = np.linalg.solve(m + np.einsum("brk,br,bri->bki", j, w, j), g[..., None])[..., 0]
+    f32 = [jnp.asarray(x, jnp.float32) for x in (m, j, w, g)]
+    out = np.asarray(jax.vmap(mjx_newton.kernels(tree.parent, 48, interpret=True))(*f32))
+    xla = np.asarray(jax.vmap(lambda *x: mjx_newton.direction(*x, tree))(*f32))
+    scale = np.abs(ref).max(axis=1, keepdims=True)
+    assert np.all(np.abs(out - ref) / scale < 2e-5) and np.all(np.abs(xla - ref) / scale < 2e-5)
+    np.testing.assert_allclose(out[0], np.linalg.solve(m[0], g[0]), rtol=1e-4, atol=1e-5 * scale[0, 0])
+    assert np.all(np.isfinite(out))
+
+
+@pytest.fixture(scope="module")
+def stance():
+    """37 stance worlds pressed into the ground and moving, and their vmapped step as MJX traces it."""
+    config = trials.TrialConfig(backend="mjx")
+    model, physics = trials.world_model(config), config.sim
+    mx = mjx.put_model(model)
+    rng = np.random.default_rng(3)
+    n = 37
+    qpos = np.repeat(model.qpos0[None], n, 0).astype(np.float32)
+    qpos[:, 2] += rng.uniform(-0.116, -0.106, n)  # the feet into the ground
+    qpos[:, 7:] += rng.normal(0, 0.05, (n, model.nq - 7))
+    qvel = rng.normal(0, 0.3, (n, model.nv)).astype(np.float32)
+    ctrl = (np.asarray(model.qpos0[7:]) + rng.normal(0, 0.2, (n, model.nu))).astype(np.float32)
+    with mjx_collision.use(physics.mjx_contacts, physics.mjx_collider):
+        d = jax.vmap(lambda q, v, u: mjx.make_data(mx).replace(qpos=q, qvel=v, ctrl=u))(
+            jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(ctrl))
+        step = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
+        plain = step(mx, d)
+        with mjx_tree.use(model, "xla"):  # the factorisations' round-off alone, for scale
+            tree = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))(mx, d)
+        with mjx_newton.use(model, "xla"):
+            ours = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))(mx, d)
+    return plain, tree, ours
+
+
+def test_a_step_with_the_direction_swapped_keeps_mjx_state(stance):
+    """One vmapped step of 37 worlds traced inside ``use``: MJX's state to float32 round-off.
+    The sums' order is the only change; in the stiffest worlds the solver amplifies it, about as
+    much as it does ``mjx_tree``'s factorisations' (2e-3 of qvel in two worlds here)."""
+    plain, tree, ours = stance
+    assert int(np.sum(np.any(plain._impl.efc_force != 0, axis=1))) >= 30  # the worlds press into the ground
+    for name, atol in (("qpos", 1e-5), ("qvel", 5e-3), ("qacc", 5e-3 / 0.002)):  # qvel's over one 2 ms step
+        np.testing.assert_allclose(getattr(ours, name), getattr(plain, name), rtol=1e-4, atol=atol, err_msg=name)
+    ours_off = np.abs(np.asarray(ours.qvel) - np.asarray(plain.qvel)).max(axis=1)
+    tree_off = np.abs(np.asarray(tree.qvel) - np.asarray(plain.qvel)).max(axis=1)
+    assert ours_off.max() <= 4 * tree_off.max() and np.median(ours_off) <= 4 * np.median(tree_off) + 1e-6
+    assert np.sum(ours_off > 1e-4) <= 5  # the rest agree to 1e-4
+    assert np.all(np.isfinite(ours.qacc))
+
+
+def test_use_swaps_the_direction_in_its_thread_only_and_restores_it(stance_tree):
+    model, _ = stance_tree
+    before = solver._update_gradient
+    seen = {}
+    with mjx_newton.use(model, "xla"):
+        assert solver._update_gradient is mjx_newton._update_gradient
+        other = threading.Thread(target=lambda: seen.update(found=mjx_newton._in_force()))
+        other.start()
+        other.join()
+        assert mjx_newton._in_force()[0] == "xla" and seen == {"found": None}  # others trace MJX's own
+    assert solver._update_gradient is before and not mjx_newton._ACTIVE
+    with pytest.raises(RuntimeError, match="inside"):
+        with mjx_newton.use(model, "xla"):
+            raise RuntimeError("inside")
+    assert solver._update_gradient is before
+    with mjx_newton.use(model, "auto"):  # no GPU here: MJX's own direction
+        assert solver._update_gradient is before
+    with pytest.raises(ValueError, match="form must be one of"):
+        with mjx_newton.use(model, "cuda"):
+            pass
+
+
+def test_check_model_refuses_a_hessian_the_kernel_does_not_build():
+    model = trials.world_model(trials.TrialConfig(backend="mjx"))
+    mjx_newton.check_model(model)
+    body = "<worldbody><body><freejoint/><geom size='0.1'/></body></worldbody>"
+    for option, match in (("cone='elliptic'", "elliptic"), ("solver='CG'", "CG solver")):
+        bad = mujoco.MjModel.from_xml_string(f"<mujoco><option {option}/>{body}</mujoco>")
+        with pytest.raises(mjx_newton.NewtonModelError, match=match):
+            mjx_newton.check_model(bad)
+    two = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><freejoint/><geom size='0.1'/>"
+        "<body pos='0.3 0 0'><joint type='hinge'/><geom size='0.1'/></body>"
+        "<body pos='-0.3 0 0'><joint type='hinge'/><geom size='0.1'/></body></body></worldbody></mujoco>")
+    with pytest.raises(mjx_newton.NewtonModelError, match="different branches"):
+        mjx_newton.check_model(two)
+
+
+def test_a_changed_mjx_is_refused_before_anything_is_swapped(monkeypatch, stance_tree):
+    model, _ = stance_tree
+    mjx_newton.check_mjx()
+    assert mjx_newton.fingerprint() == mjx_newton.AUDITED_FINGERPRINT
+    monkeypatch.setattr(mjx_newton, "_CHECKED", [])
+    monkeypatch.setattr(mjx_newton, "AUDITED_FINGERPRINT",
+                        dict(mjx_newton.AUDITED_FINGERPRINT, **{"solver.Context": "0" * 16}))
+    before = solver._update_gradient
+    with pytest.raises(mjx_collision.MJXChangedError, match=r"changed: solver\.Context"):
+        with mjx_newton.use(model, "xla"):
+            pass
+    assert solver._update_gradient is before
+
+
+def test_the_option_is_a_bool_off_by_default_and_one_of_the_swaps():
+    assert sim.SimConfig().mjx_newton is False
+    assert sim.SimConfig(mjx_newton=1).mjx_newton is True
+    with pytest.raises(ValueError, match="mjx_newton must be True or False"):
+        sim.SimConfig(mjx_newton="yes")
+    config = trials.TrialConfig().with_overrides(mjx_newton=1).sim
+    assert sim.MjxSwaps.of(config, "jax").newton and not sim.MjxSwaps.of(config, "warp").newton
+
+
+def test_the_kernel_lowers_for_a_gpu_as_the_custom_call_sim_keeps(stance_tree):
+    """Lowered for CUDA (no GPU needed), the direction is one Triton custom call of the target
+    sim._kept_program lets jax.export keep, and no loop is left."""
+    from jax import export
+
+    _, tree = stance_tree
+    program = jax.jit(jax.vmap(mjx_newton.kernels(tree.parent, 48)))
+    args = (jnp.zeros((64, 24, 24)), jnp.zeros((64, 48, 24)), jnp.zeros((64, 48)), jnp.zeros((64, 24)))
+    text = program.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count(f"@{sim.TRITON_CUSTOM_CALL}") == 1 and "stablehlo.while" not in text
+    kept = export.export(program, platforms=("cuda",),
+                         disabled_checks=[export.DisabledSafetyCheck.custom_call(sim.TRITON_CUSTOM_CALL)])(*args)
+    assert export.deserialize(kept.serialize()).platforms == ("cuda",)
