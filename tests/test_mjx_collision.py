@@ -319,3 +319,62 @@ def test_collider_output_matches_the_record_of_its_version():
                 np.testing.assert_allclose(got[field], want[field], atol=GOLDEN_TOLERANCE, err_msg=f"{key} {i} {field}")
             touching += bool(want["dist"])
     assert touching >= 12  # most positions touch the terrain, in every collider
+
+
+# the kernel swaps of MJX's solver functions: (module, the solver function it swaps, a function
+# of the fingerprint it audits)
+KERNEL_SWAPS = [("mjx_linesearch", "_linesearch", "solver._LSPoint"),
+                ("mjx_newton", "_update_gradient", "solver.Context")]
+
+
+@pytest.mark.parametrize("module, name, audited", KERNEL_SWAPS)
+def test_a_kernel_swap_is_in_force_in_its_thread_only_and_undone(module, name, audited):
+    """``use`` swaps the solver's function in its block and thread only (others trace MJX's
+    own: ``_in_force`` is None there), undoes it at the end and on an error, keeps MJX's own
+    for ``"auto"`` off a GPU, and refuses an unknown form."""
+    import importlib
+    import threading
+
+    from mujoco.mjx._src import solver
+
+    from foothold import trials
+
+    swap = importlib.import_module(f"foothold.{module}")
+    model = trials.world_model(trials.TrialConfig(backend="mjx"))
+    before, seen = getattr(solver, name), {}
+    with swap.use(model, "xla"):
+        assert getattr(solver, name) is getattr(swap, name)
+        other = threading.Thread(target=lambda: seen.update(found=swap._in_force()))
+        other.start()
+        other.join()
+        assert swap._in_force() is not None and seen == {"found": None}
+    assert getattr(solver, name) is before and not swap._ACTIVE
+    with pytest.raises(RuntimeError, match="inside"):
+        with swap.use(model, "xla"):
+            raise RuntimeError("inside")
+    assert getattr(solver, name) is before
+    with swap.use(model, "auto"):  # no GPU here: MJX's own
+        assert getattr(solver, name) is before
+    with pytest.raises(ValueError, match="form must be one of"):
+        with swap.use(model, "cuda"):
+            pass
+
+
+@pytest.mark.parametrize("module, name, audited", KERNEL_SWAPS)
+def test_a_kernel_swap_refuses_a_changed_mjx_before_swapping(module, name, audited, monkeypatch):
+    import importlib
+
+    from mujoco.mjx._src import solver
+
+    from foothold import trials
+
+    swap = importlib.import_module(f"foothold.{module}")
+    swap.check_mjx()
+    assert swap.fingerprint() == swap.AUDITED_FINGERPRINT
+    monkeypatch.setattr(swap, "_CHECKED", [])
+    monkeypatch.setattr(swap, "AUDITED_FINGERPRINT", dict(swap.AUDITED_FINGERPRINT, **{audited: "0" * 16}))
+    before = getattr(solver, name)
+    with pytest.raises(mjx_collision.MJXChangedError, match="changed: " + audited.replace(".", r"\.")):
+        with swap.use(trials.world_model(trials.TrialConfig(backend="mjx")), "xla"):
+            pass
+    assert getattr(solver, name) is before

@@ -1,7 +1,5 @@
 """MJX's Newton line search as one kernel (foothold.mjx_linesearch)."""
 
-import threading
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -97,28 +95,6 @@ def test_the_kernel_at_a_bracket_it_cannot_improve_stays_put():
     assert np.all(np.isfinite(alpha))
 
 
-def test_use_swaps_the_search_in_its_thread_only_and_restores_it():
-    model = trials.world_model(trials.TrialConfig(backend="mjx"))
-    before = solver._linesearch
-    seen = {}
-    with mjx_linesearch.use(model, "xla"):
-        assert solver._linesearch is mjx_linesearch._linesearch
-        other = threading.Thread(target=lambda: seen.update(form=mjx_linesearch._in_force()))
-        other.start()
-        other.join()
-        assert mjx_linesearch._in_force() == "xla" and seen == {"form": None}  # others trace MJX's own
-    assert solver._linesearch is before and not mjx_linesearch._ACTIVE
-    with pytest.raises(RuntimeError, match="inside"):
-        with mjx_linesearch.use(model, "xla"):
-            raise RuntimeError("inside")
-    assert solver._linesearch is before
-    with mjx_linesearch.use(model, "auto"):  # no GPU here: MJX's own search
-        assert solver._linesearch is before
-    with pytest.raises(ValueError, match="form must be one of"):
-        with mjx_linesearch.use(model, "cuda"):
-            pass
-
-
 def test_check_model_refuses_rows_the_search_does_not_treat():
     model = trials.world_model(trials.TrialConfig(backend="mjx"))
     mjx_linesearch.check_model(model)
@@ -135,19 +111,6 @@ def test_check_model_refuses_rows_the_search_does_not_treat():
         "<equality><weld body1='b'/></equality></mujoco>")
     with pytest.raises(mjx_linesearch.LinesearchModelError, match="1 equality constraints"):
         mjx_linesearch.check_model(weld)
-
-
-def test_a_changed_mjx_is_refused_before_anything_is_swapped(monkeypatch):
-    mjx_linesearch.check_mjx()
-    assert mjx_linesearch.fingerprint() == mjx_linesearch.AUDITED_FINGERPRINT
-    monkeypatch.setattr(mjx_linesearch, "_CHECKED", [])
-    monkeypatch.setattr(mjx_linesearch, "AUDITED_FINGERPRINT",
-                        dict(mjx_linesearch.AUDITED_FINGERPRINT, **{"solver._LSPoint": "0" * 16}))
-    before = solver._linesearch
-    with pytest.raises(mjx_collision.MJXChangedError, match=r"changed: solver\._LSPoint"):
-        with mjx_linesearch.use(trials.world_model(trials.TrialConfig(backend="mjx")), "xla"):
-            pass
-    assert solver._linesearch is before
 
 
 def test_the_option_is_a_bool_in_the_physics_config_and_off_by_default():

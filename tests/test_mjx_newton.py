@@ -1,14 +1,11 @@
 """MJX's Newton direction as one kernel (foothold.mjx_newton)."""
 
-import threading
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
-from mujoco.mjx._src import solver
 
 from foothold import mjx_collision, mjx_newton, mjx_tree, sim, trials
 
@@ -96,28 +93,6 @@ def test_a_step_with_the_direction_swapped_keeps_mjx_state(stance):
     assert np.all(np.isfinite(ours.qacc))
 
 
-def test_use_swaps_the_direction_in_its_thread_only_and_restores_it(stance_tree):
-    model, _ = stance_tree
-    before = solver._update_gradient
-    seen = {}
-    with mjx_newton.use(model, "xla"):
-        assert solver._update_gradient is mjx_newton._update_gradient
-        other = threading.Thread(target=lambda: seen.update(found=mjx_newton._in_force()))
-        other.start()
-        other.join()
-        assert mjx_newton._in_force()[0] == "xla" and seen == {"found": None}  # others trace MJX's own
-    assert solver._update_gradient is before and not mjx_newton._ACTIVE
-    with pytest.raises(RuntimeError, match="inside"):
-        with mjx_newton.use(model, "xla"):
-            raise RuntimeError("inside")
-    assert solver._update_gradient is before
-    with mjx_newton.use(model, "auto"):  # no GPU here: MJX's own direction
-        assert solver._update_gradient is before
-    with pytest.raises(ValueError, match="form must be one of"):
-        with mjx_newton.use(model, "cuda"):
-            pass
-
-
 def test_check_model_refuses_a_hessian_the_kernel_does_not_build():
     model = trials.world_model(trials.TrialConfig(backend="mjx"))
     mjx_newton.check_model(model)
@@ -132,20 +107,6 @@ def test_check_model_refuses_a_hessian_the_kernel_does_not_build():
         "<body pos='-0.3 0 0'><joint type='hinge'/><geom size='0.1'/></body></body></worldbody></mujoco>")
     with pytest.raises(mjx_newton.NewtonModelError, match="different branches"):
         mjx_newton.check_model(two)
-
-
-def test_a_changed_mjx_is_refused_before_anything_is_swapped(monkeypatch, stance_tree):
-    model, _ = stance_tree
-    mjx_newton.check_mjx()
-    assert mjx_newton.fingerprint() == mjx_newton.AUDITED_FINGERPRINT
-    monkeypatch.setattr(mjx_newton, "_CHECKED", [])
-    monkeypatch.setattr(mjx_newton, "AUDITED_FINGERPRINT",
-                        dict(mjx_newton.AUDITED_FINGERPRINT, **{"solver.Context": "0" * 16}))
-    before = solver._update_gradient
-    with pytest.raises(mjx_collision.MJXChangedError, match=r"changed: solver\.Context"):
-        with mjx_newton.use(model, "xla"):
-            pass
-    assert solver._update_gradient is before
 
 
 def test_the_option_is_a_bool_off_by_default_and_one_of_the_swaps():

@@ -302,6 +302,33 @@ def audit(checked: list, audited: dict[str, str], modules: dict, replaces: str, 
     checked.append(True)
 
 
+def kernel_form(form: str, forms: tuple[str, ...]) -> str | None:
+    """The form a kernel swap (``mjx_linesearch``, ``mjx_newton``) traces with: ``form`` itself,
+    or for ``"auto"`` the Pallas kernel on a GPU and None (MJX's own) elsewhere; ValueError for
+    a form not in ``forms``."""
+    if form not in forms:
+        raise ValueError(f"form must be one of {forms}, got {form!r}")
+    if form == "auto":
+        return "pallas" if jax.default_backend() == "gpu" else None
+    return form
+
+
+@contextlib.contextmanager
+def swapped(module, name: str, replacement, lock, active: list, entry):
+    """Inside the block, ``module.name`` is ``replacement`` and ``entry`` is the last of
+    ``active`` (the swap's record of the block in force); both are undone when it ends, also on
+    an error. ``lock`` (the swap's) holds one block at a time: the name is a module global."""
+    with lock:
+        before = getattr(module, name)
+        setattr(module, name, replacement)
+        active.append(entry)
+        try:
+            yield
+        finally:
+            active.pop()
+            setattr(module, name, before)
+
+
 def check_mjx() -> None:
     """Raises :class:`MJXChangedError` unless the installed mujoco-mjx is AUDITED_MJX with the
     audited source of every private function the colliders rely on (and MJX's own table entry

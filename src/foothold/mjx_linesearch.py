@@ -275,24 +275,14 @@ def use(model: mujoco.MjModel | None, form: str = "auto"):
     ``form``: ``"xla"`` :func:`search` as XLA ops, ``"pallas"`` :func:`kernels` compiled by
     Triton, ``"interpret"`` the kernel in Pallas' interpreter, ``"auto"`` the kernel when JAX's
     default backend is a GPU and MJX's own search otherwise."""
-    if form not in KERNEL_FORMS:
-        raise ValueError(f"form must be one of {KERNEL_FORMS}, got {form!r}")
+    form = mjx_collision.kernel_form(form, KERNEL_FORMS)
     if model is None:
         yield
         return
     check_mjx()
     check_model(model)
-    if form == "auto":
-        if jax.default_backend() != "gpu":
-            yield
-            return
-        form = "pallas"
-    with _LOCK:
-        before = solver._linesearch
-        solver._linesearch = _linesearch
-        _ACTIVE.append((threading.get_ident(), form))
-        try:
-            yield
-        finally:
-            _ACTIVE.pop()
-            solver._linesearch = before
+    if form is None:
+        yield
+        return
+    with mjx_collision.swapped(solver, "_linesearch", _linesearch, _LOCK, _ACTIVE, (threading.get_ident(), form)):
+        yield

@@ -213,25 +213,15 @@ def use(model: mujoco.MjModel | None, form: str = "auto"):
     ends, also on an error. ``form``: ``"xla"`` :func:`direction`, ``"pallas"`` the kernel
     compiled by Triton, ``"interpret"`` the kernel in Pallas' interpreter, ``"auto"`` the kernel
     when JAX's default backend is a GPU and MJX's own direction otherwise."""
-    if form not in KERNEL_FORMS:
-        raise ValueError(f"form must be one of {KERNEL_FORMS}, got {form!r}")
+    form = mjx_collision.kernel_form(form, KERNEL_FORMS)
     if model is None:
         yield
         return
     check_mjx()
     check_model(model)
-    if form == "auto":
-        if jax.default_backend() != "gpu":
-            yield
-            return
-        form = "pallas"
-    tree = mjx_tree.tree_of(model.dof_parentid)
-    with _LOCK:
-        before = solver._update_gradient
-        solver._update_gradient = _update_gradient
-        _ACTIVE.append((threading.get_ident(), form, tree))
-        try:
-            yield
-        finally:
-            _ACTIVE.pop()
-            solver._update_gradient = before
+    if form is None:
+        yield
+        return
+    entry = (threading.get_ident(), form, mjx_tree.tree_of(model.dof_parentid))
+    with mjx_collision.swapped(solver, "_update_gradient", _update_gradient, _LOCK, _ACTIVE, entry):
+        yield
