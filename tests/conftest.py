@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from typing import NamedTuple
 
 # MuJoCo picks its OpenGL platform once, when mujoco is first imported: EGL renders offscreen
 # without a display (tests/test_render.py); a desktop session keeps its own choice.
@@ -81,3 +82,40 @@ def _fake_run_trials(batch, config):
 def fake_run_trials():
     """The stand-in for trials.run_trials above (pass it as collect's ``run_batch``)."""
     return _fake_run_trials
+
+
+class PressedStance(NamedTuple):
+    model: object  # the stance world's mujoco.MjModel
+    physics: object  # its SimConfig
+    mx: object  # its mjx.Model
+    d: object  # the batch's mjx.Data
+    plain: object  # its state after one vmapped mjx.step as MJX traces it
+    text: str  # that step's StableHLO
+
+
+@pytest.fixture(scope="session")
+def pressed_stance() -> PressedStance:
+    """37 stance worlds (a partial last kernel program of 32) pressed into the ground and
+    moving, and one vmapped MJX step of them: the batch the kernel swaps of MJX's solver
+    (mjx_linesearch, mjx_newton) are checked on."""
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from foothold import mjx_collision, trials
+
+    config = trials.TrialConfig(backend="mjx")
+    model, physics = trials.world_model(config), config.sim
+    mx = mjx.put_model(model)
+    rng = np.random.default_rng(3)
+    n = 37
+    qpos = np.repeat(model.qpos0[None], n, 0).astype(np.float32)
+    qpos[:, 2] += rng.uniform(-0.116, -0.106, n)  # the feet (at the trunk's height in qpos0) into the ground at z = -0.05
+    qpos[:, 7:] += rng.normal(0, 0.05, (n, model.nq - 7))
+    qvel = rng.normal(0, 0.3, (n, model.nv)).astype(np.float32)
+    ctrl = (np.asarray(model.qpos0[7:]) + rng.normal(0, 0.2, (n, model.nu))).astype(np.float32)
+    with mjx_collision.use(physics.mjx_contacts, physics.mjx_collider):
+        d = jax.vmap(lambda q, v, u: mjx.make_data(mx).replace(qpos=q, qvel=v, ctrl=u))(
+            jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(ctrl))
+        step = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
+        plain, text = step(mx, d), step.lower(mx, d).as_text()
+    return PressedStance(model, physics, mx, d, plain, text)

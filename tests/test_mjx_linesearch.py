@@ -12,25 +12,8 @@ from foothold import mjx_collision, mjx_linesearch, trials
 
 
 @pytest.fixture(scope="module")
-def stance():
-    """37 stance worlds (a partial last kernel program) pressed into the ground and moving,
-    their vmapped step as MJX traces it, and its state."""
-    config = trials.TrialConfig(backend="mjx")
-    model, physics = trials.world_model(config), config.sim
-    mx = mjx.put_model(model)
-    rng = np.random.default_rng(3)
-    n = 37
-    qpos = np.repeat(model.qpos0[None], n, 0).astype(np.float32)
-    qpos[:, 2] += rng.uniform(-0.116, -0.106, n)  # the feet (at the trunk's height in qpos0) into the ground at z = -0.05
-    qpos[:, 7:] += rng.normal(0, 0.05, (n, model.nq - 7))
-    qvel = rng.normal(0, 0.3, (n, model.nv)).astype(np.float32)
-    ctrl = (np.asarray(model.qpos0[7:]) + rng.normal(0, 0.2, (n, model.nu))).astype(np.float32)
-    with mjx_collision.use(physics.mjx_contacts, physics.mjx_collider):
-        d = jax.vmap(lambda q, v, u: mjx.make_data(mx).replace(qpos=q, qvel=v, ctrl=u))(
-            jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(ctrl))
-        step = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
-        plain, text = step(mx, d), step.lower(mx, d).as_text()
-    return model, physics, mx, d, plain, text
+def stance(pressed_stance):
+    return pressed_stance
 
 
 def _step_in(form, stance):

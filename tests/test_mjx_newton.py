@@ -54,24 +54,12 @@ def test_the_kernel_solves_the_newton_system(stance_tree):
 
 
 @pytest.fixture(scope="module")
-def stance():
-    """37 stance worlds pressed into the ground and moving, and their vmapped step as MJX traces it."""
-    config = trials.TrialConfig(backend="mjx")
-    model, physics = trials.world_model(config), config.sim
-    mx = mjx.put_model(model)
-    rng = np.random.default_rng(3)
-    n = 37
-    qpos = np.repeat(model.qpos0[None], n, 0).astype(np.float32)
-    qpos[:, 2] += rng.uniform(-0.116, -0.106, n)  # the feet into the ground
-    qpos[:, 7:] += rng.normal(0, 0.05, (n, model.nq - 7))
-    qvel = rng.normal(0, 0.3, (n, model.nv)).astype(np.float32)
-    ctrl = (np.asarray(model.qpos0[7:]) + rng.normal(0, 0.2, (n, model.nu))).astype(np.float32)
+def stance(pressed_stance):
+    """The pressed stance worlds' step as MJX traces it, with mjx_tree's XLA factorisations
+    (their round-off alone, for scale) and with the direction swapped (the XLA form)."""
+    model, physics, mx, d, plain, _ = pressed_stance
     with mjx_collision.use(physics.mjx_contacts, physics.mjx_collider):
-        d = jax.vmap(lambda q, v, u: mjx.make_data(mx).replace(qpos=q, qvel=v, ctrl=u))(
-            jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(ctrl))
-        step = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
-        plain = step(mx, d)
-        with mjx_tree.use(model, "xla"):  # the factorisations' round-off alone, for scale
+        with mjx_tree.use(model, "xla"):
             tree = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))(mx, d)
         with mjx_newton.use(model, "xla"):
             ours = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))(mx, d)
