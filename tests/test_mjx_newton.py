@@ -117,6 +117,12 @@ def test_the_kernel_lowers_for_a_gpu_as_the_custom_call_sim_keeps(stance_tree):
     args = (jnp.zeros((64, 24, 24)), jnp.zeros((64, 48, 24)), jnp.zeros((64, 48)), jnp.zeros((64, 24)))
     text = program.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert text.count(f"@{sim.TRITON_CUSTOM_CALL}") == 1 and "stablehlo.while" not in text
+    # the rows are a loop in the kernel, not unrolled: its size (and Triton's compile) does not
+    # grow with them (unrolled, 48 rows made a module of 808 kB)
+    more = jax.jit(jax.vmap(mjx_newton.kernels(tree.parent, 96)))
+    more_args = (args[0], jnp.zeros((64, 96, 24)), jnp.zeros((64, 96)), args[3])
+    assert len(more.trace(*more_args).lower(lowering_platforms=("cuda",)).as_text()) < 1.05 * len(text)
+    assert len(text) < 300_000
     kept = export.export(program, platforms=("cuda",),
                          disabled_checks=[export.DisabledSafetyCheck.custom_call(sim.TRITON_CUSTOM_CALL)])(*args)
     assert export.deserialize(kept.serialize()).platforms == ("cuda",)

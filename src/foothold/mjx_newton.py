@@ -11,7 +11,8 @@ solve (``mjx_tree``'s kernels with ``mjx_tree=1``), each reading and writing the
 :func:`kernels` does it in one Triton kernel per call, for a dof tree that ``mjx_tree`` treats
 (a trunk and chains hung from its end): each program (one warp) takes 32 worlds, sums each
 constraint row's ``D J[r, k] J[r, i]`` into the Hessian's entries on the tree's pattern (the
-only ones its factor reads: ``mjx_tree``), eliminates them as ``mjx_tree``'s factor kernel
+only ones its factor reads: ``mjx_tree``) in a loop over the rows (unrolled, the kernel was
+eight times larger; physics.md §6), eliminates them as ``mjx_tree``'s factor kernel
 does and solves with the factor as its solve kernel does, all in registers; only the direction
 is written. ``M`` and ``J`` do not change in the solver's loop, so XLA lays them out for the
 kernel once per step. :func:`direction` is the same computation as XLA ops (the product and
@@ -73,7 +74,10 @@ def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, 
     tr = {(k, i): m_ref[k * nv + i, cols] for k in range(t) for i in range(k + 1)}
     xy = [tuple({key: view[...] for key, view in views.items()} for views in mjx_tree._run_views(m_ref, cols, nv, t, run))
           for run in runs]
-    for r in range(nefc):
+
+    def add_row(r, carry):  # one row's terms; a loop, not unrolled: the kernel stays small to compile
+        tr, xy = carry
+        tr, xy = dict(tr), [(dict(x), dict(y)) for x, y in xy]
         w = w_ref[r, cols]
         jt = [j_ref[r * nv + k, cols] for k in range(t)]
         wjt = [w * v for v in jt]
@@ -86,6 +90,10 @@ def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, 
                 x[q, i] = x[q, i] + wjc[q] * jt[i][None, :]
             for q, q2 in y:
                 y[q, q2] = y[q, q2] + wjc[q] * jc[q2]
+        return tr, xy
+
+    tr, xy = jax.lax.fori_loop(0, nefc, add_row, (tr, xy))
+    tr, xy = dict(tr), [(dict(x), dict(y)) for x, y in xy]
     chains = []
     for run, (x, y) in zip(runs, xy):  # mjx_tree's factor kernel, in registers
         for (i, j), term in mjx_tree._eliminate_run(x, y, len(run.dofs), t).items():
