@@ -370,3 +370,29 @@ def test_world_height_checks_over_blocks_find_any_bad_world(where):
     z[-1, 0, 0] = lo
     with pytest.raises(TerrainError, match=rf"\[{lo:.4f}, {hi + 0.01:.4f}\] m fall outside"):
         sim.hfield_batch(z)
+
+
+def test_the_mjx_runner_keys_and_keeps_its_program_by_the_swaps(monkeypatch):
+    """The MJX swaps a runner traces with (SimConfig.mjx_*, as sim.MjxSwaps) are part of the
+    kept program's signature, so a program kept without one is never served with it; a model
+    a swap refuses is refused before anything is traced or kept."""
+    from foothold import mjx_newton, trials
+
+    seen = []
+
+    def kept(trace, specs, signature, model, mesh):
+        seen.append(signature)
+        raise RuntimeError("stop before tracing")
+
+    monkeypatch.setattr(sim, "_kept_program", kept)
+    model = trials.world_model(trials.TrialConfig(backend="mjx"))
+    both = sim.MjxSwaps.of(sim.SimConfig(mjx_tree=True, mjx_newton=True), "jax")
+    for swaps in (sim.MjxSwaps(), both):
+        with pytest.raises(RuntimeError, match="stop before tracing"):
+            sim._mjx_runner(model, 3, (2,), 4, "jax", swaps=swaps)
+    assert seen[0][:-1] == seen[1][:-1] and seen[0][-1] == sim.MjxSwaps() and seen[1][-1] == both
+    elliptic = sim._copy_model(model)
+    elliptic.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    with pytest.raises(mjx_newton.NewtonModelError, match="elliptic"):
+        sim._mjx_runner(elliptic, 3, (2,), 4, "jax", swaps=sim.MjxSwaps(newton=True))
+    assert len(seen) == 2
