@@ -22,6 +22,7 @@ the robot's feet are the only geoms that touch the terrain.
 from __future__ import annotations
 
 import contextlib
+import threading
 
 import jax
 import jax.numpy as jp
@@ -327,6 +328,15 @@ def swapped(module, name: str, replacement, lock, active: list, entry):
         finally:
             active.pop()
             setattr(module, name, before)
+
+
+def in_force(active: list):
+    """What a kernel swap's block in force in this thread recorded (the last entry of
+    ``active`` after its thread, as :func:`swapped` put it there), or None outside its blocks
+    and in other threads."""
+    if not active or active[-1][0] != threading.get_ident():
+        return None
+    return active[-1][1:]
 
 
 def check_mjx() -> None:

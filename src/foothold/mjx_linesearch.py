@@ -180,17 +180,7 @@ def kernels(nefc: int, ls_iterations: int, interpret: bool = False):
                                [np.zeros(x.shape[0], np.float32)], 2, interpret)
         return out[0], out[1] > 0.5
 
-    @jax.custom_batching.custom_vmap
-    def one(jaref, jv, efc_d, quad_gauss, gtol):
-        alpha, improved = batch(jaref[None], jv[None], efc_d[None], quad_gauss[None], gtol[None])
-        return alpha[0], improved[0]
-
-    @one.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        args = [x if b else jp.broadcast_to(x, (axis_size, *x.shape)) for x, b in zip(args, in_batched)]
-        return batch(*args), (True, True)
-
-    return one
+    return mjx_tree.per_world(batch)
 
 
 def check_model(model: mujoco.MjModel) -> None:
@@ -231,9 +221,8 @@ _ACTIVE: list[tuple[int, str]] = []  # (thread, form) of the block in force
 
 def _in_force() -> str | None:
     """The form of the block in force in this thread, or None."""
-    if not _ACTIVE or _ACTIVE[-1][0] != threading.get_ident():
-        return None
-    return _ACTIVE[-1][1]
+    found = mjx_collision.in_force(_ACTIVE)
+    return None if found is None else found[0]
 
 
 def _linesearch(m, d, ctx):

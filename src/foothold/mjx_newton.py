@@ -76,8 +76,7 @@ def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, 
           for run in runs]
 
     def add_row(r, carry):  # one row's terms; a loop, not unrolled: the kernel stays small to compile
-        tr, xy = carry
-        tr, xy = dict(tr), [(dict(x), dict(y)) for x, y in xy]
+        tr, xy = carry  # fresh per trace: updated in place
         w = w_ref[r, cols]
         jt = [j_ref[r * nv + k, cols] for k in range(t)]
         wjt = [w * v for v in jt]
@@ -93,7 +92,6 @@ def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, 
         return tr, xy
 
     tr, xy = jax.lax.fori_loop(0, nefc, add_row, (tr, xy))
-    tr, xy = dict(tr), [(dict(x), dict(y)) for x, y in xy]
     chains = []
     for run, (x, y) in zip(runs, xy):  # mjx_tree's factor kernel, in registers
         for (i, j), term in mjx_tree._eliminate_run(x, y, len(run.dofs), t).items():
@@ -136,16 +134,7 @@ def kernels(parent: tuple[int, ...], nefc: int, interpret: bool = False):
         x = mjx_tree._launch(functools.partial(_newton_kernel, **shape), inputs, pads, nv, interpret)
         return x.T
 
-    @jax.custom_batching.custom_vmap
-    def one(m_dense, efc_j, weights, grad):
-        return batch(m_dense[None], efc_j[None], weights[None], grad[None])[0]
-
-    @one.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        args = [x if b else jp.broadcast_to(x, (axis_size, *x.shape)) for x, b in zip(args, in_batched)]
-        return batch(*args), True
-
-    return one
+    return mjx_tree.per_world(batch)
 
 
 def check_model(model: mujoco.MjModel) -> None:
@@ -189,9 +178,7 @@ _ACTIVE: list[tuple[int, str, mjx_tree.Tree]] = []  # (thread, form, tree) of th
 
 def _in_force() -> tuple[str, mjx_tree.Tree] | None:
     """The form and tree of the block in force in this thread, or None."""
-    if not _ACTIVE or _ACTIVE[-1][0] != threading.get_ident():
-        return None
-    return _ACTIVE[-1][1], _ACTIVE[-1][2]
+    return mjx_collision.in_force(_ACTIVE)
 
 
 def _update_gradient(m, d, ctx):

@@ -467,25 +467,26 @@ def kernels(parent: tuple[int, ...], interpret: bool = False) -> Kernels:
         x = x.T.reshape(batch, nv, n)
         return x[..., 0] if vector else x
 
+    return Kernels(per_world(factor_batch), per_world(solve_batch))
+
+
+def per_world(batch):
+    """A function of one world's arrays from ``batch``, a function of arrays with a leading
+    batch axis: called alone it runs ``batch`` on a batch of one; under ``vmap`` it runs
+    ``batch`` once on the whole batch (arguments without the batch axis broadcast to it), so
+    that a kernel of a batch is one launch (``custom_vmap``)."""
+
     @jax.custom_batching.custom_vmap
-    def factor_one(a):
-        return factor_batch(a[None])[0]
+    def one(*args):
+        return jax.tree_util.tree_map(lambda x: x[0], batch(*(x[None] for x in args)))
 
-    @factor_one.def_vmap
-    def _factor_rule(axis_size, in_batched, a):
-        (batched,) = in_batched
-        return factor_batch(a if batched else jp.broadcast_to(a, (axis_size, *a.shape))), True
+    @one.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = [x if b else jp.broadcast_to(x, (axis_size, *x.shape)) for x, b in zip(args, in_batched)]
+        out = batch(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    @jax.custom_batching.custom_vmap
-    def solve_one(f, b):
-        return solve_batch(f[None], b[None])[0]
-
-    @solve_one.def_vmap
-    def _solve_rule(axis_size, in_batched, f, b):
-        f, b = (x if batched else jp.broadcast_to(x, (axis_size, *x.shape)) for x, batched in zip((f, b), in_batched))
-        return solve_batch(f, b), True
-
-    return Kernels(factor_one, solve_one)
+    return one
 
 
 def check_model(model: mujoco.MjModel) -> None:
