@@ -107,3 +107,27 @@ def test_time_program_times_the_compiled_call_apart_from_compiling(bench_common)
     assert len(calls) == 5  # the first call and four timed ones, each run once
     assert set(timing) == {"lower_s", "compile_s", "per_round_us"}
     assert timing["lower_s"] >= 0 and timing["compile_s"] >= 0 and timing["per_round_us"] > 0
+
+
+def test_swap_agreement_bootstraps_over_trials_and_refuses_a_bad_variant(tmp_path):
+    """benchmarks/swap_agreement.py: Spearman over the feet ok in every run, with a bootstrap
+    that resamples whole trials (identical slippage: 1 in every resample; noise: an interval
+    below 1; feet not ok are left out), and a bad --variant stops it before any work."""
+    sys.path.insert(0, str(BENCHMARKS))
+    import swap_agreement
+
+    rng = np.random.default_rng(0)
+    a = rng.random((40, 6))
+    ok = np.ones(a.shape, bool)
+    ok[3], ok[5, 2] = False, False
+    same = swap_agreement.agreement(a, a, ok)
+    assert same == pytest.approx({"spearman": 1.0, "p5": 1.0, "p95": 1.0, "max_abs_diff": 0.0})
+    noisy = swap_agreement.agreement(a, a + rng.normal(0, 0.2, a.shape), ok)
+    assert 0.5 < noisy["p5"] < noisy["p95"] < 1 and noisy["spearman"] < 1
+    far = a.copy()
+    far[3], far[5, 2] = 100.0, -100.0
+    assert swap_agreement.agreement(a, far, ok) == pytest.approx(same)
+    out = tmp_path / "agreement.json"
+    run = subprocess.run([sys.executable, str(BENCHMARKS / "swap_agreement.py"), "--variant", "foo=1",
+                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "no field" in run.stderr and not out.exists()

@@ -331,7 +331,8 @@ KERNEL_SWAPS = [("mjx_linesearch", "_linesearch", "solver._LSPoint"),
 def test_a_kernel_swap_is_in_force_in_its_thread_only_and_undone(module, name, audited):
     """``use`` swaps the solver's function in its block and thread only (others trace MJX's
     own: ``_in_force`` is None there), undoes it at the end and on an error, keeps MJX's own
-    for ``"auto"`` off a GPU, and refuses an unknown form."""
+    for ``"auto"`` off a GPU (the XLA form inside ``mjx_collision.xla_off_gpu``), and refuses
+    an unknown form."""
     import importlib
     import threading
 
@@ -355,6 +356,14 @@ def test_a_kernel_swap_is_in_force_in_its_thread_only_and_undone(module, name, a
     assert getattr(solver, name) is before
     with swap.use(model, "auto"):  # no GPU here: MJX's own
         assert getattr(solver, name) is before
+    with mjx_collision.xla_off_gpu():  # ... unless asked for the XLA form, in every thread
+        other = threading.Thread(target=lambda: seen.update(form=mjx_collision.kernel_form("auto", swap.KERNEL_FORMS)))
+        other.start()
+        other.join()
+        with swap.use(model, "auto"):
+            found = swap._in_force()  # the form, or (form, tree)
+            assert getattr(solver, name) is getattr(swap, name) and "xla" in (found, found[0])
+    assert seen["form"] == "xla" and mjx_collision.kernel_form("auto", swap.KERNEL_FORMS) is None
     with pytest.raises(ValueError, match="form must be one of"):
         with swap.use(model, "cuda"):
             pass

@@ -303,14 +303,31 @@ def audit(checked: list, audited: dict[str, str], modules: dict, replaces: str, 
     checked.append(True)
 
 
+_XLA_OFF_GPU: list[bool] = []  # one entry per xla_off_gpu block in force (process-wide)
+
+
+@contextlib.contextmanager
+def xla_off_gpu():
+    """Inside the block (in every thread), :func:`kernel_form` resolves ``"auto"`` off a GPU to
+    the kernel swaps' XLA forms instead of MJX's own: how their arithmetic is checked on a CPU
+    through a sweep's own path (``benchmarks/swap_agreement.py``). Trace inside the block."""
+    _XLA_OFF_GPU.append(True)
+    try:
+        yield
+    finally:
+        _XLA_OFF_GPU.pop()
+
+
 def kernel_form(form: str, forms: tuple[str, ...]) -> str | None:
     """The form a kernel swap (``mjx_linesearch``, ``mjx_newton``) traces with: ``form`` itself,
-    or for ``"auto"`` the Pallas kernel on a GPU and None (MJX's own) elsewhere; ValueError for
-    a form not in ``forms``."""
+    or for ``"auto"`` the Pallas kernel on a GPU and None (MJX's own) elsewhere (the XLA form
+    inside :func:`xla_off_gpu`); ValueError for a form not in ``forms``."""
     if form not in forms:
         raise ValueError(f"form must be one of {forms}, got {form!r}")
     if form == "auto":
-        return "pallas" if jax.default_backend() == "gpu" else None
+        if jax.default_backend() == "gpu":
+            return "pallas"
+        return "xla" if _XLA_OFF_GPU else None
     return form
 
 
