@@ -131,3 +131,20 @@ def test_swap_agreement_bootstraps_over_trials_and_refuses_a_bad_variant(tmp_pat
     run = subprocess.run([sys.executable, str(BENCHMARKS / "swap_agreement.py"), "--variant", "foo=1",
                           "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 2 and "no field" in run.stderr and not out.exists()
+
+
+def test_triton_compile_parts_reads_kernels_ttir_and_pass_timings():
+    """benchmarks/triton_compile_parts.py (no GPU, no triton package needed for this part): each
+    Pallas kernel lowered for CUDA is one Triton custom call whose IR prints as TTIR text, and
+    MLIR's pass-timing report is read into its longest passes (the totals left out)."""
+    sys.path.insert(0, str(BENCHMARKS))
+    import triton_compile_parts as parts
+
+    fn, args = parts.kernel_cases(batch=8)["tree_solve"]
+    (text, warps), = parts.triton_ir(fn, args)
+    assert "tt.func" in text and text.count("tt.load") > 20 and "tt.store" in text and warps == 1
+    report = ("  ----Wall Time----  ----Name----\n    9.5000 (100.0%)  Total\n    8.0290 ( 84.5%)  TritonGPUCoalesce\n"
+              "    0.4157 (  4.4%)  Rest\n    0.2000 (  2.1%)  TritonGPURemoveLayoutConversions\n"
+              "    0.0300 (  0.3%)  Canonicalizer\n")
+    assert parts.passes(report, top=2) == [{"pass": "TritonGPUCoalesce", "s": 8.029},
+                                           {"pass": "TritonGPURemoveLayoutConversions", "s": 0.2}]
