@@ -374,8 +374,9 @@ def test_world_height_checks_over_blocks_find_any_bad_world(where):
 
 def test_the_mjx_runner_keys_and_keeps_its_program_by_the_swaps(monkeypatch):
     """The MJX swaps a runner traces with (SimConfig.mjx_*, as sim.MjxSwaps) are part of the
-    kept program's signature, so a program kept without one is never served with it; a model
-    a swap refuses is refused before anything is traced or kept."""
+    kept program's signature, so a program kept without one is never served with it, and so
+    is the form their "auto" resolves to (mjx_collision.xla_off_gpu); a model a swap refuses
+    is refused before anything is traced or kept."""
     from foothold import mjx_newton, trials
 
     seen = []
@@ -390,9 +391,15 @@ def test_the_mjx_runner_keys_and_keeps_its_program_by_the_swaps(monkeypatch):
     for swaps in (sim.MjxSwaps(), both):
         with pytest.raises(RuntimeError, match="stop before tracing"):
             sim._mjx_runner(model, 3, (2,), 4, "jax", swaps=swaps)
-    assert seen[0][:-1] == seen[1][:-1] and seen[0][-1] == sim.MjxSwaps() and seen[1][-1] == both
+    assert seen[0][:-2] == seen[1][:-2] and seen[0][-2:] == (sim.MjxSwaps(), None) and seen[1][-2:] == (both, None)
+    from foothold import mjx_collision
+
+    with mjx_collision.xla_off_gpu(), pytest.raises(RuntimeError, match="stop before tracing"):
+        sim._mjx_runner(model, 3, (2,), 4, "jax", swaps=both)  # "auto" is the XLA form there: its own program
+    assert seen[2][:-1] == seen[1][:-1] and seen[2][-1] == "xla"
+    seen.clear()
     elliptic = sim._copy_model(model)
     elliptic.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     with pytest.raises(mjx_newton.NewtonModelError, match="elliptic"):
         sim._mjx_runner(elliptic, 3, (2,), 4, "jax", swaps=sim.MjxSwaps(newton=True))
-    assert len(seen) == 2
+    assert not seen

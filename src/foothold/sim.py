@@ -146,6 +146,17 @@ class MjxSwaps(NamedTuple):
                 module.check_mjx()
                 module.check_model(model)
 
+    def kernel_form(self) -> str | None:
+        """The form (``mjx_collision.kernel_form`` of ``"auto"``: ``"pallas"``, ``"xla"`` or
+        None, MJX's own) that the kernel swaps that are on trace with now, None without them:
+        part of a kept program's key, so that a program traced in one form is not served for
+        another (``mjx_collision.xla_off_gpu``)."""
+        if not (self.linesearch or self.newton):
+            return None
+        from foothold import mjx_collision
+
+        return mjx_collision.kernel_form("auto", ("auto",))
+
     @contextlib.contextmanager
     def use(self, model: mujoco.MjModel):
         """Inside the block (in its thread), MJX is traced with the swaps that are on, for
@@ -720,7 +731,8 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
     mesh = devices.batch_mesh() if mesh is None else mesh
     swaps = MjxSwaps(*map(bool, swaps)) if impl == "jax" else MjxSwaps()  # MJX-Warp has its own kernels
-    key = (id(model), n_steps, marks, batch, impl, contacts, collider, swaps, devices.mesh_key(mesh))
+    key = (id(model), n_steps, marks, batch, impl, contacts, collider, swaps, swaps.kernel_form(),
+           devices.mesh_key(mesh))
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
@@ -736,7 +748,7 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     specs = [jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding) for shape in shapes]
     program = _kept_program(
         lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, swaps),
-        specs, ("rollout", n_steps, marks, batch, impl, contacts, collider, swaps), model, mesh)
+        specs, ("rollout", n_steps, marks, batch, impl, contacts, collider, swaps, swaps.kernel_form()), model, mesh)
     lowered = program.lower(*specs)
     if traced is not None:
         _settle(traced)

@@ -125,7 +125,8 @@ def _mjx_program(model, meta, batch, config, scorers, impl, mesh):
         leaf = np.asarray(leaf)
         digest.update(f"{leaf.dtype}{leaf.shape}".encode() + leaf.tobytes())
     key = (batch.terrains[0].shape, float(meta[1]), tuple(map(float, meta[0])), walk.z_range(batch.terrains),
-           runs.config_hash(config), impl, digest.hexdigest(), devices.mesh_key(mesh))
+           runs.config_hash(config), impl, sim.MjxSwaps.of(config.sim, impl).kernel_form(), digest.hexdigest(),
+           devices.mesh_key(mesh))
     if key not in _PROGRAMS:
         while len(_PROGRAMS) >= _PROGRAMS_KEPT:
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
