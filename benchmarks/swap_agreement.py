@@ -2,14 +2,13 @@
 
 The swaps (``mjx_tree``, ``mjx_linesearch``, ``mjx_newton``) compute MJX's step with the sums in
 another order, so their slippage differs from the defaults' by round-off that a contact's
-stick-slip can amplify. One small sample can make a swap look worse than it is (physics.md §6:
-32 trials put ``mjx_newton`` at Spearman 0.974 against the defaults, 256 at 0.997). This script
-runs one seeded sample of unseen trials (a seed no test or tuning uses) through the sweep's
-own path (``trials.run_trials``) with the defaults, MuJoCo C and each variant, and writes per
-variant Spearman rho of per-foot slippage against the defaults' MJX and against C, with a 90 %
-bootstrap interval over trials (the feet of a trial resampled together), over the feet ok in
-every run. Off a GPU the kernel swaps run their XLA forms (``mjx_collision.xla_off_gpu``); on a
-GPU their kernels.
+stick-slip can amplify, and one small sample can make a swap look worse than it is (physics.md
+§6 has a case and this script's figures). This script runs one seeded sample of unseen trials (a
+seed no test or tuning uses) through the sweep's own path (``trials.run_trials``) with the
+defaults, MuJoCo C and each variant, and writes per variant Spearman rho of per-foot slippage
+against the defaults' MJX and against C, with a 90 % bootstrap interval over trials (the feet of
+a trial resampled together), over the feet ok in every run. Off a GPU the kernel swaps run their
+XLA forms (``mjx_collision.xla_off_gpu``); on a GPU their kernels.
 
 Usage: PYTHONPATH=src python benchmarks/swap_agreement.py [--trials 256] [--seed 4099]
        [--variant mjx_newton=1 ...] [--out benchmarks/acceptance/swap_agreement_<device>.json]

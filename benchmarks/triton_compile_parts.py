@@ -1,14 +1,14 @@
 """Where Triton spends the compile of foothold's Pallas kernels, measured off the GPU.
 
 On a GPU, XLA compiles each Pallas kernel's Triton IR (TTIR) with its own copy of Triton when it
-compiles the program, and a program with ``mjx_newton=1`` compiled 17 s longer than without it
-on one H200 (physics.md §6). This script lowers the kernels for CUDA (``lowering_platforms``:
-no GPU needed), takes each Triton custom call's IR out of the lowered module as TTIR text, and,
-where the ``triton`` package is installed (``pip install triton``: not a foothold dependency),
-compiles it for an NVIDIA target (sm_90 by default, the H100/H200) with MLIR's pass timing, one
-kernel per subprocess. It writes per kernel the TTIR's size (lines, loads, stores), the compile
-seconds and the passes that took longest. pip's Triton is not the device's XLA's, so the seconds
-are a proxy for where the time goes, not the device's figure.
+compiles the program; physics.md §6 has what it costs a program with ``mjx_newton=1``. This
+script lowers the kernels for CUDA (``lowering_platforms``: no GPU needed), takes each Triton
+custom call's IR out of the lowered module as TTIR text, and, where the ``triton`` package is
+installed (``pip install triton``: not a foothold dependency), compiles it for an NVIDIA target
+(sm_90 by default, the H100/H200) with MLIR's pass timing, one kernel per subprocess. It writes
+per kernel the TTIR's size (lines, loads, stores), the compile seconds and the passes that took
+longest. pip's Triton is not the device's XLA's, so the seconds are a proxy for where the time
+goes, not the device's figure.
 
 Usage: PYTHONPATH=src python benchmarks/triton_compile_parts.py [--kernel newton ...] [--arch 90]
        [--out benchmarks/acceptance/triton_compile_parts_<host>.json]
