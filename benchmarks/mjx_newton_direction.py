@@ -11,7 +11,8 @@ one leg), the rows' weights random with a quarter of them zero (``mjx_hessian.ja
 directions per call inside one jitted scan, each from the last one's gradient, with ``M`` and
 ``J`` fixed as in the solver's loop; the fastest of five calls after a first (compile) call.
 Prints one JSON line: microseconds per direction of the whole batch for each form, and each
-form's largest difference from MJX's, relative to its largest entry.
+form's largest difference from MJX's in the sum of the ten directions (the first call's output:
+each form compiles once), relative to that sum's largest entry.
 """
 from __future__ import annotations
 
@@ -61,19 +62,22 @@ def main(argv=None) -> int:
 
     def program(fn):
         def rounds_of(m, j, w, g):  # each direction's gradient is the last one's moved: none is hoisted
-            def body(g, _):
-                return g + 1e-3 * fn(m, j, w, g), None
-            return jax.lax.scan(body, g, None, rounds)[0]
+            def body(carry, _):
+                g, total = carry
+                x = fn(m, j, w, g)
+                return (g + 1e-3 * x, total + x), None
+            return jax.lax.scan(body, (g, jnp.zeros_like(g)), None, rounds)[0][1]  # the directions' sum
         return jax.jit(jax.vmap(rounds_of))
 
     out = {"device": jax.devices()[0].device_kind, "batch": n, "rows": args.rows}
-    ref = jax.jit(jax.vmap(forms["mjx"]))(m, j, w, g)  # one direction, to compare the forms by
+    ref = None  # MJX's form's sum of the directions, to compare the forms by (one compile each)
     for name, fn in forms.items():
-        timing, _ = time_program(program(fn), (m, j, w, g), rounds)
+        timing, x = time_program(program(fn), (m, j, w, g), rounds)
         out[name] = {"lower_s": timing["lower_s"], "compile_s": timing["compile_s"],
                      "per_direction_us": timing["per_round_us"]}
-        if name != "mjx":
-            x = jax.jit(jax.vmap(fn))(m, j, w, g)
+        if ref is None:
+            ref = x
+        else:
             out[name]["max_rel_difference"] = float(jnp.max(jnp.abs(ref - x)) / jnp.max(jnp.abs(ref)))
         print(name, json.dumps(out[name]), file=sys.stderr, flush=True)
     print(json.dumps(out))
