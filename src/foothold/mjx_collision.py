@@ -333,13 +333,14 @@ def kernel_form(form: str, forms: tuple[str, ...]) -> str | None:
 
 @contextlib.contextmanager
 def swapped(module, name: str, replacement, lock, active: list, entry):
-    """Inside the block, ``module.name`` is ``replacement`` and ``entry`` is the last of
-    ``active`` (the swap's record of the block in force); both are undone when it ends, also on
-    an error. ``lock`` (the swap's) holds one block at a time: the name is a module global."""
+    """Inside the block, ``module.name`` is ``replacement`` and ``(thread, *entry)`` is the last
+    of ``active`` (the swap's record of the block in force, with the block's thread: what
+    :func:`in_force` reads); both are undone when it ends, also on an error. ``lock`` (the
+    swap's) holds one block at a time: the name is a module global."""
     with lock:
         before = getattr(module, name)
         setattr(module, name, replacement)
-        active.append(entry)
+        active.append((threading.get_ident(), *entry))
         try:
             yield
         finally:
@@ -348,9 +349,8 @@ def swapped(module, name: str, replacement, lock, active: list, entry):
 
 
 def in_force(active: list):
-    """What a kernel swap's block in force in this thread recorded (the last entry of
-    ``active`` after its thread, as :func:`swapped` put it there), or None outside its blocks
-    and in other threads."""
+    """What a kernel swap's block in force in this thread recorded (the ``entry`` that
+    :func:`swapped` put last in ``active``), or None outside its blocks and in other threads."""
     if not active or active[-1][0] != threading.get_ident():
         return None
     return active[-1][1:]

@@ -273,5 +273,5 @@ def use(model: mujoco.MjModel | None, form: str = "auto"):
     if form is None:
         yield
         return
-    with mjx_collision.swapped(solver, "_linesearch", _linesearch, _LOCK, _ACTIVE, (threading.get_ident(), form)):
+    with mjx_collision.swapped(solver, "_linesearch", _linesearch, _LOCK, _ACTIVE, (form,)):
         yield

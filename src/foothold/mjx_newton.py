@@ -217,6 +217,6 @@ def use(model: mujoco.MjModel | None, form: str = "auto"):
     if form is None:
         yield
         return
-    entry = (threading.get_ident(), form, mjx_tree.tree_of(model.dof_parentid))
+    entry = (form, mjx_tree.tree_of(model.dof_parentid))
     with mjx_collision.swapped(solver, "_update_gradient", _update_gradient, _LOCK, _ACTIVE, entry):
         yield
