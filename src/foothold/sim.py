@@ -731,8 +731,8 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
 
     mesh = devices.batch_mesh() if mesh is None else mesh
     swaps = MjxSwaps(*map(bool, swaps)) if impl == "jax" else MjxSwaps()  # MJX-Warp has its own kernels
-    key = (id(model), n_steps, marks, batch, impl, contacts, collider, swaps, swaps.kernel_form(),
-           devices.mesh_key(mesh))
+    form = swaps.kernel_form()
+    key = (id(model), n_steps, marks, batch, impl, contacts, collider, swaps, form, devices.mesh_key(mesh))
     if key in _RUNNERS:
         return _RUNNERS[key][0]
     import jax
@@ -748,7 +748,7 @@ def _mjx_runner(model, n_steps: int, marks: tuple[int, ...], batch: int, impl: s
     specs = [jax.ShapeDtypeStruct((batch, *shape), jnp.float32, sharding=sharding) for shape in shapes]
     program = _kept_program(
         lambda: _rollout_program(model, n_steps, marks, impl, contacts, collider, mesh, swaps),
-        specs, ("rollout", n_steps, marks, batch, impl, contacts, collider, swaps, swaps.kernel_form()), model, mesh)
+        specs, ("rollout", n_steps, marks, batch, impl, contacts, collider, swaps, form), model, mesh)
     lowered = program.lower(*specs)
     if traced is not None:
         _settle(traced)
