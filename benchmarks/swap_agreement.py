@@ -7,8 +7,9 @@ stick-slip can amplify, and one small sample can make a swap look worse than it 
 seed no test or tuning uses) through the sweep's own path (``trials.run_trials``) with the
 defaults, MuJoCo C and each variant, and writes per variant Spearman rho of per-foot slippage
 against the defaults' MJX and against C, with a 90 % bootstrap interval over trials (the feet of
-a trial resampled together), over the feet ok in every run. Off a GPU the kernel swaps run their
-XLA forms (``mjx_collision.xla_off_gpu``); on a GPU their kernels.
+a trial resampled together), over the feet ok in every run, and draws each run's slippage
+against the defaults' (beside the JSON, as .png). Off a GPU the kernel swaps run their XLA forms
+(``mjx_collision.xla_off_gpu``); on a GPU their kernels.
 
 Usage: PYTHONPATH=src python benchmarks/swap_agreement.py [--trials 256] [--seed 4099]
        [--variant mjx_newton=1 ...] [--out benchmarks/acceptance/swap_agreement_<device>.json]
@@ -30,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from _common import device_name, override_text, parse_overrides, write_acceptance  # noqa: E402
 
-from foothold import bench_stages, mjx_collision, trials  # noqa: E402
+from foothold import bench_stages, mjx_collision, plots, trials  # noqa: E402
 from foothold.runs import run_metadata  # noqa: E402
 
 VARIANTS = ("mjx_tree=1", "mjx_linesearch=1", "mjx_newton=1", "mjx_tree=1,mjx_newton=1",
@@ -81,11 +82,15 @@ def main(argv=None):
             rows[name] = {"against_mjx": agreement(slip[name], slip["mjx"], ok),
                           "against_c": agreement(slip[name], slip["c"], ok), "wall_s": wall[name]}
     device = device_name("mjx")
-    write_acceptance({"benchmark": "swap_agreement", "device": device, "trials": args.trials, "seed": args.seed,
-                      "kernel_forms": "xla" if jax.default_backend() != "gpu" else "pallas",
-                      "feet_compared": int(ok.sum()), "feet": int(ok.size),
-                      "median_slippage_mjx": float(np.median(slip["mjx"][ok])), "results": rows,
-                      "metadata": run_metadata()}, f"swap_agreement_{device}", args.out)
+    out = write_acceptance({"benchmark": "swap_agreement", "device": device, "trials": args.trials, "seed": args.seed,
+                            "kernel_forms": "xla" if jax.default_backend() != "gpu" else "pallas",
+                            "feet_compared": int(ok.sum()), "feet": int(ok.size),
+                            "median_slippage_mjx": float(np.median(slip["mjx"][ok])), "results": rows,
+                            "metadata": run_metadata()}, f"swap_agreement_{device}", args.out)
+    figure = out.with_suffix(".png")
+    plots.slippage_agreement(slip["mjx"][ok], {"MuJoCo C" if name == "c" else name: slip[name][ok] for name in runs if name != "mjx"}, figure)
+    print(f"wrote {figure}")
+
 
 if __name__ == "__main__":
     main()

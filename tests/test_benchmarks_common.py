@@ -112,7 +112,8 @@ def test_time_program_times_the_compiled_call_apart_from_compiling(bench_common)
 def test_swap_agreement_bootstraps_over_trials_and_refuses_a_bad_variant(tmp_path):
     """benchmarks/swap_agreement.py: Spearman over the feet ok in every run, with a bootstrap
     that resamples whole trials (identical slippage: 1 in every resample; noise: an interval
-    below 1; feet not ok are left out), and a bad --variant stops it before any work."""
+    below 1; feet not ok are left out), its figure is drawn, and a bad --variant stops it
+    before any work."""
     sys.path.insert(0, str(BENCHMARKS))
     import swap_agreement
 
@@ -127,6 +128,14 @@ def test_swap_agreement_bootstraps_over_trials_and_refuses_a_bad_variant(tmp_pat
     far = a.copy()
     far[3], far[5, 2] = 100.0, -100.0
     assert swap_agreement.agreement(a, far, ok) == pytest.approx(same)
+    from matplotlib import image
+
+    from foothold import plots
+
+    picture = tmp_path / "agreement.png"  # the script's figure: one log-log panel per run
+    plots.slippage_agreement(a[ok], {"MuJoCo C": far[ok], "mjx_newton=1": a[ok] * 1.01, "x": a[ok]}, picture)
+    pixels = image.imread(picture)
+    assert pixels.shape[1] > 2.5 * pixels.shape[0] and pixels[..., :3].std() > 0.05  # three panels side by side
     out = tmp_path / "agreement.json"
     run = subprocess.run([sys.executable, str(BENCHMARKS / "swap_agreement.py"), "--variant", "foo=1",
                           "--out", str(out)], capture_output=True, text=True, timeout=300)

@@ -306,6 +306,40 @@ def local_map_assessment(heights, cell: float, q, verdict, best_rc, path: str | 
     plt.close(fig)
 
 
+def slippage_agreement(reference: np.ndarray, others: Mapping[str, np.ndarray], path: str | os.PathLike, *,
+                       reference_name: str = "defaults' MJX", floor: float = 1e-4) -> None:
+    """Per-foot slippage of each of ``others`` against ``reference`` (the same feet, 1-D), one
+    log-log panel each with the diagonal and the rank correlation; slippage under ``floor`` is
+    drawn at it (counted in the panel)."""
+    from scipy.stats import spearmanr
+
+    ref = np.asarray(reference, dtype=np.float64)
+    n = len(others)
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.0 * rows), squeeze=False)
+    top = max(float(np.max(ref)), *(float(np.max(v)) for v in others.values()), 10 * floor)
+    for ax, (name, values) in zip(axes.ravel(), others.items()):
+        values = np.asarray(values, dtype=np.float64)
+        low = int(np.sum((ref < floor) | (values < floor)))
+        ax.scatter(np.maximum(ref, floor), np.maximum(values, floor), s=5, alpha=0.5)
+        ax.plot([floor, top], [floor, top], color="0.4", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlim(floor * 0.8, top * 1.25)
+        ax.set_ylim(floor * 0.8, top * 1.25)
+        ax.set_xlabel(f"slippage, {reference_name}")
+        ax.set_ylabel(f"slippage, {name}")
+        ax.set_title(f"{name}\nSpearman {spearmanr(ref, values).statistic:.4f}, {ref.size} feet"
+                     + (f" ({low} under {floor:g})" if low else ""), fontsize=9)
+        ax.grid(alpha=0.3, which="both")
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    runs.atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
 # --- walking (paper Fig. 9, Fig. 10) ------------------------------------------------------------
 
 def accumulated_slippage_figure(curves: Mapping[str, np.ndarray], path: str | os.PathLike, *,
