@@ -82,12 +82,30 @@ def triton_ir(fn, args) -> list[tuple[str, int]]:
 
 
 def compile_one(path: str, warps: int, arch: int) -> None:
-    """(In a subprocess with MLIR_ENABLE_TIMING=1.) Compiles one TTIR file; prints its seconds."""
+    """(In a subprocess with MLIR_ENABLE_TIMING=1.) Compiles one TTIR file as XLA does, Triton's
+    TTIR passes (canonicalisation, CSE, ...) first, then the rest; prints its seconds and the size
+    of the TTIR the GPU passes get. ``triton.compile`` of an IR file alone would skip the passes of
+    the file's own stage, leaving the coalescing pass an IR three times larger."""
     import triton
+    from triton._C.libtriton import ir
     from triton.backends.compiler import GPUTarget
+    from triton.compiler.compiler import IRSource, make_backend
 
+    target = GPUTarget("cuda", arch, 32)
+    backend = make_backend(target)
+    options = {"num_warps": warps, "num_stages": 1}
+    parsed = backend.parse_options(options)
     tic = time.perf_counter()
-    triton.compile(path, target=GPUTarget("cuda", arch, 32), options={"num_warps": warps, "num_stages": 1})
+    context = ir.context()
+    module = IRSource(path, context, backend).make_ir(target, parsed, backend.get_codegen_implementation(parsed),
+                                                       backend.get_module_map(), context)
+    backend.make_ttir(module, {}, parsed, arch)
+    text = str(module)
+    passed = Path(path).with_suffix(".passed.ttir")
+    passed.write_text(text)
+    print(f"ttir_passed_ops {len(re.findall(r'= [a-z_]+[.][a-z_]+', text))}")
+    print(f"ttir_passed_memory_ops {text.count('tt.load') + text.count('tt.store')}")
+    triton.compile(str(passed), target=target, options=options)
     print(f"compile_s {time.perf_counter() - tic:.3f}")
 
 
@@ -136,6 +154,8 @@ def main(argv=None):
                 if run.returncode != 0:
                     raise SystemExit(f"{name}: triton's compile failed: {run.stderr[-2000:]}")
                 row["compile_s"] = float(re.search(r"compile_s ([0-9.]+)", run.stdout).group(1))
+                for key in ("ttir_passed_ops", "ttir_passed_memory_ops"):
+                    row[key] = int(re.search(key + r" ([0-9]+)", run.stdout).group(1))
                 row["top_passes"] = passes(run.stdout + run.stderr)
             rows[name] = row
             print(name, row, file=sys.stderr, flush=True)

@@ -65,15 +65,14 @@ def direction(m_dense, efc_j, weights, grad, tree: mjx_tree.Tree):
     return mjx_tree.solve(mjx_tree.factor((h + h.T) * 0.5, tree), grad, tree)
 
 
-def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, block):
+def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, interpret, block):
     from jax.experimental import pallas as pl
 
     cols = pl.ds(pl.program_id(0) * block, block)
     t = trunk
     # the Hessian's entries on the pattern: M's, then each row's D J[r, k] J[r, i] added
     tr = {(k, i): m_ref[k * nv + i, cols] for k in range(t) for i in range(k + 1)}
-    xy = [tuple({key: view[...] for key, view in views.items()} for views in mjx_tree._run_views(m_ref, cols, nv, t, run))
-          for run in runs]
+    xy = [mjx_tree.load_run_entries(m_ref, cols, nv, t, run, interpret) for run in runs]
 
     def add_row(r, carry):  # one row's terms; a loop, not unrolled: the kernel stays small to compile
         tr, xy = carry  # fresh per trace: updated in place
@@ -83,7 +82,8 @@ def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, 
         for k, i in tr:
             tr[k, i] = tr[k, i] + wjt[k] * jt[i]
         for run, (x, y) in zip(runs, xy):  # a run's chains side by side, as mjx_tree's kernels take them
-            jc = [j_ref.at[pl.ds(r * nv + d, run.size, run.step), cols][...] for d in run.dofs]
+            jc = [mjx_tree.load_run(j_ref.at[pl.ds(r * nv + d, run.size, run.step), cols], run, interpret=interpret)
+                  for d in run.dofs]
             wjc = [w[None, :] * v for v in jc]
             for q, i in x:
                 x[q, i] = x[q, i] + wjc[q] * jt[i][None, :]
@@ -105,10 +105,11 @@ def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, 
         return ref.at[pl.ds(run.dofs[r], run.size, run.step), cols]
 
     def load(j):
-        return [entries(g_ref, runs[j], r)[...] for r in range(len(runs[j].dofs))]
+        return [mjx_tree.load_run(entries(g_ref, runs[j], r), runs[j], interpret=interpret)
+                for r in range(len(runs[j].dofs))]
 
     def store(j, r, value):
-        entries(x_ref, runs[j], r)[...] = value
+        mjx_tree.store_run(entries(x_ref, runs[j], r), value, runs[j], interpret)
 
     xt = mjx_tree._solve_column([g_ref[k, cols] for k in range(t)], load, store, lt, inv_dt, chains, t)
     for k in range(t):
@@ -123,7 +124,7 @@ def kernels(parent: tuple[int, ...], nefc: int, interpret: bool = False):
     ``vmap`` batches into one launch; ``interpret`` runs it in Pallas' interpreter."""
     tree = mjx_tree.tree_of(parent)
     nv = tree.nv
-    shape = dict(trunk=tree.trunk, runs=mjx_tree._runs(tree), nv=nv, nefc=int(nefc))
+    shape = dict(trunk=tree.trunk, runs=mjx_tree._runs(tree), nv=nv, nefc=int(nefc), interpret=interpret)
     eye = np.eye(nv, dtype=np.float32).reshape(-1)  # padding worlds: M = I, no rows, grad 0
 
     def batch(m_dense, efc_j, weights, grad):

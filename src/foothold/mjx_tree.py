@@ -248,26 +248,68 @@ KERNEL_WARPS = 1  # warps of a Triton program: 32 worlds each (physics.md §6)
 
 class _Run(NamedTuple):
     """``size`` chains of one length side by side: chain ``c``'s ``r``-th dof is
-    ``dofs[r] + c * step``."""
+    ``dofs[r] + c * step``. The first ``lead`` chains only pad the run to a power of two (a
+    Triton tensor's size): their lanes lie on earlier dofs and are masked out of every load
+    (read as zeros, ones on their diagonal) and every store."""
 
     dofs: tuple[int, ...]
     size: int
     step: int
+    lead: int = 0
 
 
 def _runs(tree: Tree) -> list[_Run]:
-    """The tree's chains as runs of a power of two (the binary digits of each group's count)
-    of chains whose dofs step evenly; a group that does not step evenly, chain by chain."""
+    """The tree's chains as runs of a power of two of chains whose dofs step evenly: one run of
+    each such group, padded in front with masked chains where there are dofs enough before it
+    (one run compiles far faster than several: physics.md §6), else the binary digits of the
+    group's count; a group that does not step evenly, chain by chain."""
     runs = []
     for group in tree.groups:
         steps = np.diff(group, axis=0)
         even = len(group) > 1 and np.all(steps == steps[0, 0])
+        step = int(steps[0, 0]) if even else 0
+        lead = (1 << (len(group) - 1).bit_length()) - len(group) if even else 0
+        if even and lead * step <= group[0, 0]:
+            runs.append(_Run(tuple(int(d) - lead * step for d in group[0]), len(group) + lead, step, lead))
+            continue
         c = 0
         while c < len(group):
             size = 1 << (len(group) - c).bit_length() - 1 if even else 1
-            runs.append(_Run(tuple(int(d) for d in group[c]), size, int(steps[0, 0]) if even else 0))
+            runs.append(_Run(tuple(int(d) for d in group[c]), size, step))
             c += size
     return runs
+
+
+def _real(run: _Run, shape):
+    """The mask of a run's real chains over a view of ``shape`` (chains first)."""
+    return jax.lax.broadcasted_iota(jp.int32, shape, 0) >= run.lead
+
+
+def load_run(view, run: _Run, diagonal: bool = False, interpret: bool = False):
+    """A view of a run's entries (chains, worlds) as values, its padding chains' lanes not read
+    but zeros (ones for a ``diagonal`` entry, so that their pivots stay finite). Pallas'
+    interpreter has no strided masked load: there the lanes are read and replaced."""
+    if not run.lead:
+        return view[...]
+    other = 1.0 if diagonal else 0.0
+    if interpret:
+        return jp.where(_real(run, view.shape), view[...], other)
+    from jax.experimental.pallas import triton as pltriton
+
+    return pltriton.load(view, mask=_real(run, view.shape), other=other)
+
+
+def store_run(view, value, run: _Run, interpret: bool = False) -> None:
+    """Writes a run's entries (chains, worlds) to a view, its padding chains' lanes left as they
+    are (in Pallas' interpreter: read and written back)."""
+    if not run.lead:
+        view[...] = value
+    elif interpret:
+        view[...] = jp.where(_real(run, view.shape), value, view[...])
+    else:
+        from jax.experimental.pallas import triton as pltriton
+
+        pltriton.store(view, value, mask=_real(run, view.shape))
 
 
 def _entries(ref, rows, nv: int, run: _Run, k: int, i: int, col_step: int):
@@ -285,6 +327,13 @@ def _run_views(ref, rows, nv: int, trunk: int, run: _Run):
     x = {(r, i): _entries(ref, rows, nv, run, r, i, 0) for r in range(n) for i in range(trunk)}
     y = {(r, q): _entries(ref, rows, nv, run, r, run.dofs[q], run.step) for r in range(n) for q in range(r + 1)}
     return x, y
+
+
+def load_run_entries(ref, rows, nv: int, trunk: int, run: _Run, interpret: bool = False):
+    """A run's entries ``x``, ``y`` (:func:`_run_views`) as values (:func:`load_run`)."""
+    x, y = _run_views(ref, rows, nv, trunk, run)
+    return ({key: load_run(view, run, interpret=interpret) for key, view in x.items()},
+            {(r, q): load_run(view, run, r == q, interpret) for (r, q), view in y.items()})
 
 
 def _eliminate_run(x, y, n: int, t: int) -> dict:
@@ -323,19 +372,19 @@ def _eliminate_trunk(tr, t: int) -> None:
             tr[k, i] = tmp
 
 
-def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, block):
+def _factor_kernel(a_ref, _zeros_ref, f_ref, *, trunk, runs, nv, interpret, block):
     from jax.experimental import pallas as pl
 
     rows = pl.ds(pl.program_id(0) * block, block)
     t = trunk
     tr = {(k, i): a_ref[k * nv + i, rows] for k in range(t) for i in range(k + 1)}
     for run in runs:  # each chain eliminated into its trunk block, the chains of a run side by side
-        x, y = ({key: view[...] for key, view in views.items()} for views in _run_views(a_ref, rows, nv, t, run))
+        x, y = load_run_entries(a_ref, rows, nv, t, run, interpret)
         for (i, j), term in _eliminate_run(x, y, len(run.dofs), t).items():
             tr[i, j] = tr[i, j] - jp.sum(term, axis=0)
         for values, views in zip((x, y), _run_views(f_ref, rows, nv, t, run)):
             for key, view in views.items():
-                view[...] = values[key]
+                store_run(view, values[key], run, interpret)
     _eliminate_trunk(tr, t)
     for (k, i), v in tr.items():  # f_ref is zero outside the pattern
         f_ref[k * nv + i, rows] = v
@@ -380,7 +429,7 @@ def _solve_column(xt, load, store, lt, inv_dt, chains, t: int):
     return xt
 
 
-def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, block):
+def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, interpret, block):
     from jax.experimental import pallas as pl
 
     rows = pl.ds(pl.program_id(0) * block, block)
@@ -389,7 +438,7 @@ def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, block):
     inv_dt = [1.0 / f_ref[k * nv + k, rows] for k in range(t)]
     chains = []
     for run in runs:
-        lx, ly = ({key: view[...] for key, view in views.items()} for views in _run_views(f_ref, rows, nv, t, run))
+        lx, ly = load_run_entries(f_ref, rows, nv, t, run, interpret)
         chains.append((run, lx, ly, [1.0 / ly[r, r] for r in range(len(run.dofs))]))
 
     def b_entries(ref, run, r, c):
@@ -398,10 +447,11 @@ def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, block):
     for c in range(n_cols):  # column by column of b
         xt = [b_ref[k * n_cols + c, rows] for k in range(t)]
         def load(j):
-            return [b_entries(b_ref, runs[j], r, c)[...] for r in range(len(runs[j].dofs))]
+            return [load_run(b_entries(b_ref, runs[j], r, c), runs[j], interpret=interpret)
+                    for r in range(len(runs[j].dofs))]
 
         def store(j, r, value):
-            b_entries(x_ref, runs[j], r, c)[...] = value
+            store_run(b_entries(x_ref, runs[j], r, c), value, runs[j], interpret)
 
         xt = _solve_column(xt, load, store, lt, inv_dt, chains, t)
         for k in range(t):
@@ -448,7 +498,7 @@ def kernels(parent: tuple[int, ...], interpret: bool = False) -> Kernels:
     """The Pallas kernels of the tree of ``dof_parentid`` ``parent``; ``interpret`` runs them in
     Pallas' interpreter (any backend) instead of compiling them with Triton (a GPU)."""
     tree = tree_of(parent)
-    nv, shape = tree.nv, dict(trunk=tree.trunk, runs=_runs(tree), nv=tree.nv)
+    nv, shape = tree.nv, dict(trunk=tree.trunk, runs=_runs(tree), nv=tree.nv, interpret=interpret)
     eye = np.eye(nv, dtype=np.float32).reshape(-1)  # padding rows: a factor and a solve of them stay finite
 
     def factor_batch(a):  # the kernels see the worlds' entries as rows: XLA transposes around them
