@@ -236,8 +236,8 @@ def solve(f, b, tree: Tree):
 # Triton kernel each: one world per GPU thread, the factor's entries in registers, mj_factorM's
 # and mj_solveLD's loops unrolled at trace time over the tree's pattern, and the chains of a
 # group eliminated side by side in small tensors (runs of a power of two of chains whose dofs
-# step evenly: the hexapod's six legs are a run of four and one of two), so that the unrolled
-# program, and Triton's compile, stay small. The kernels read and write each entry of the
+# step evenly: the hexapod's six legs are one run of eight, its first two chains masked), so
+# that the unrolled program, and Triton's compile, stay small. The kernels read and write each entry of the
 # batch's matrices as a row over the worlds, so that a program's load is one coalesced read.
 # MJX's step is traced per world and batched by ``vmap``; a custom batching rule hands the
 # whole batch to one launch. Off the GPU they run in Pallas' interpreter (for the tests), and
