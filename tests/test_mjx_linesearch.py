@@ -27,13 +27,14 @@ def _step_in(form, stance):
 @pytest.mark.parametrize("form", ["xla", "interpret"])
 def test_the_search_keeps_the_step_of_mjx_and_its_inner_loop_goes(form, stance):
     """One vmapped step of 37 worlds traced inside ``use``: MJX's state to float32 round-off
-    (the sums' order is the only change), and the search's scan is gone from the program: the
-    Newton loop is the only loop of the XLA form, the interpreter's grid loop is the other."""
+    (the sums' order is the only change), and MJX's scan of conds is gone from the program: the
+    Newton loop is the only loop of the XLA form (its steps unrolled); the interpreter adds its
+    grid loop and the kernel's loop over the search's steps."""
     *_, plain, plain_text = stance
     assert int(np.sum(np.any(plain._impl.efc_force != 0, axis=1))) >= 30  # the worlds press into the ground
     text, out = _step_in(form, stance)
     loops = text.count("stablehlo.while")
-    assert loops == (1 if form == "xla" else 2) and plain_text.count("stablehlo.while") == 2
+    assert loops == (1 if form == "xla" else 3) and plain_text.count("stablehlo.while") == 2
     for name in ("qpos", "qvel", "qacc"):
         np.testing.assert_allclose(getattr(out, name), getattr(plain, name), rtol=1e-4, atol=1e-3, err_msg=name)
     assert np.all(np.isfinite(out.qacc))

@@ -70,13 +70,15 @@ def _where(c, a: _Point, b: _Point) -> _Point:
     return _Point(*(jp.where(c, x, y) for x, y in zip(a, b)))
 
 
-def search(jaref, jv, efc_d, quad_gauss, gtol, ls_iterations: int):
+def search(jaref, jv, efc_d, quad_gauss, gtol, ls_iterations: int, loop: bool = False):
     """MJX's zoom line search (``solver._linesearch`` from its ``p0`` to its step, pyramidal
     cones, no equality or friction-loss rows) over rows along axis 0 of ``jaref``, ``jv`` and
     ``efc_d`` (``Jaref``, ``J search``, ``efc_D``); ``quad_gauss``: the three coefficients of the
     Gauss term's quadratic, ``gtol``: MJX's gradient tolerance. Returns ``(alpha, improved)``:
     the step and whether it lowers the cost, shaped like ``gtol`` (a world's scalar, or a
-    vector of worlds along the last axis)."""
+    vector of worlds along the last axis). ``loop``: the search's steps as a loop (the kernel's
+    form: LLVM and ptxas compile a fifth of the code, physics.md §6), else unrolled (the XLA
+    form: no loop inside the Newton loop)."""
     dtype = jaref.dtype
     quad = ((0.5 * jaref * jaref) * efc_d, (jv * jaref) * efc_d, (0.5 * jv * jv) * efc_d)
     minval = jp.asarray(mujoco.mjMINVAL, dtype)
@@ -133,10 +135,20 @@ def search(jaref, jv, efc_d, quad_gauss, gtol, ls_iterations: int):
     lo, hi = _where(lesser, lo, p0), _where(lesser, p0, lo)
     swap = jp.ones_like(gtol, dtype=bool)
     going = go_on(lo, hi, swap, 0)
-    for ls_iter in range(1, ls_iterations + 1):  # _while_loop_scan: a step while the last one asks for more
+
+    def iteration(ls_iter, carry):  # _while_loop_scan: a step while the last one asks for more
+        lo, hi, swap, going = carry
         lo_next, hi_next, swap_next = body(lo, hi)
         lo, hi, swap = _where(going, lo_next, lo), _where(going, hi_next, hi), jp.where(going, swap_next, swap)
-        going = going & go_on(lo, hi, swap, ls_iter)
+        return lo, hi, swap, going & go_on(lo, hi, swap, ls_iter)
+
+    carry = (lo, hi, swap, going)
+    if loop:
+        carry = jax.lax.fori_loop(1, ls_iterations + 1, iteration, carry)
+    else:
+        for ls_iter in range(1, ls_iterations + 1):
+            carry = iteration(ls_iter, carry)
+    lo, hi, swap, going = carry
     improved = (lo.cost < p0.cost) | (hi.cost < p0.cost)
     return jp.where(lo.cost < hi.cost, lo.alpha, hi.alpha), improved
 
@@ -156,7 +168,7 @@ def _kernel(x_ref, o_ref, *, rows, ls_iterations, block):
     cols = pl.ds(pl.program_id(0) * block, block)
     jaref, jv, efc_d = (x_ref[pl.ds(k * rows, rows), cols] for k in range(3))
     quad_gauss = [x_ref[3 * rows + k, cols] for k in range(3)]
-    alpha, improved = search(jaref, jv, efc_d, quad_gauss, x_ref[3 * rows + 3, cols], ls_iterations)
+    alpha, improved = search(jaref, jv, efc_d, quad_gauss, x_ref[3 * rows + 3, cols], ls_iterations, loop=True)
     o_ref[0, cols] = alpha
     o_ref[1, cols] = improved.astype(alpha.dtype)
 
