@@ -88,7 +88,8 @@ def main(argv=None):
                             "median_slippage_mjx": float(np.median(slip["mjx"][ok])), "results": rows,
                             "metadata": run_metadata()}, f"swap_agreement_{device}", args.out)
     figure = out.with_suffix(".png")
-    plots.slippage_agreement(slip["mjx"][ok], {"MuJoCo C" if name == "c" else name: slip[name][ok] for name in runs if name != "mjx"}, figure)
+    others = {"MuJoCo C" if name == "c" else name: slip[name][ok] for name in runs if name != "mjx"}
+    plots.slippage_agreement(slip["mjx"][ok], others, figure)
     print(f"wrote {figure}")
 
 

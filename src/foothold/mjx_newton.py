@@ -101,19 +101,7 @@ def _newton_kernel(m_ref, j_ref, w_ref, g_ref, x_ref, *, trunk, runs, nv, nefc, 
     lt = {(k, i): v for (k, i), v in tr.items() if i < k}
     inv_dt = [1.0 / tr[k, k] for k in range(t)]
 
-    def entries(ref, run, r):
-        return ref.at[pl.ds(run.dofs[r], run.size, run.step), cols]
-
-    def load(j):
-        return [mjx_tree.load_run(entries(g_ref, runs[j], r), runs[j], interpret=interpret)
-                for r in range(len(runs[j].dofs))]
-
-    def store(j, r, value):
-        mjx_tree.store_run(entries(x_ref, runs[j], r), value, runs[j], interpret)
-
-    xt = mjx_tree._solve_column([g_ref[k, cols] for k in range(t)], load, store, lt, inv_dt, chains, t)
-    for k in range(t):
-        x_ref[k, cols] = xt[k]
+    mjx_tree.solve_column_refs(g_ref, x_ref, 0, 1, cols, lt, inv_dt, chains, t, interpret)
 
 
 @functools.lru_cache(maxsize=None)

@@ -441,21 +441,29 @@ def _solve_kernel(f_ref, b_ref, x_ref, *, trunk, runs, nv, n_cols, interpret, bl
         lx, ly = load_run_entries(f_ref, rows, nv, t, run, interpret)
         chains.append((run, lx, ly, [1.0 / ly[r, r] for r in range(len(run.dofs))]))
 
-    def b_entries(ref, run, r, c):
+    for c in range(n_cols):  # column by column of b
+        solve_column_refs(b_ref, x_ref, c, n_cols, rows, lt, inv_dt, chains, t, interpret)
+
+
+def solve_column_refs(b_ref, x_ref, c: int, n_cols: int, rows, lt, inv_dt, chains, t: int, interpret: bool) -> None:
+    """:func:`_solve_column` of column ``c`` of the worlds' ``(nv, n_cols)`` right-hand sides in
+    ``b_ref`` (a ref of (nv * n_cols, worlds)), written to the same entries of ``x_ref``; the
+    factor (``lt``, ``inv_dt``, ``chains``) as :func:`_solve_column` takes it."""
+    from jax.experimental import pallas as pl
+
+    def entries(ref, run, r):
         return ref.at[pl.ds(run.dofs[r] * n_cols + c, run.size, run.step * n_cols), rows]
 
-    for c in range(n_cols):  # column by column of b
-        xt = [b_ref[k * n_cols + c, rows] for k in range(t)]
-        def load(j):
-            return [load_run(b_entries(b_ref, runs[j], r, c), runs[j], interpret=interpret)
-                    for r in range(len(runs[j].dofs))]
+    def load(j):
+        run = chains[j][0]
+        return [load_run(entries(b_ref, run, r), run, interpret=interpret) for r in range(len(run.dofs))]
 
-        def store(j, r, value):
-            store_run(b_entries(x_ref, runs[j], r, c), value, runs[j], interpret)
+    def store(j, r, value):
+        store_run(entries(x_ref, chains[j][0], r), value, chains[j][0], interpret)
 
-        xt = _solve_column(xt, load, store, lt, inv_dt, chains, t)
-        for k in range(t):
-            x_ref[k * n_cols + c, rows] = xt[k]
+    xt = _solve_column([b_ref[k * n_cols + c, rows] for k in range(t)], load, store, lt, inv_dt, chains, t)
+    for k in range(t):
+        x_ref[k * n_cols + c, rows] = xt[k]
 
 
 def _launch(kernel, inputs, pads, out_rows: int, interpret: bool, zeroed: bool = False):
