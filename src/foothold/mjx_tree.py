@@ -466,6 +466,42 @@ def solve_column_refs(b_ref, x_ref, c: int, n_cols: int, rows, lt, inv_dt, chain
         x_ref[k * n_cols + c, rows] = xt[k]
 
 
+def _source_of_kernels():
+    """One traceback for every op of foothold's Pallas kernels (see :func:`one_source`), or
+    None where this jax has no way to give one (the kernels are then traced at their callers'
+    stacks, as jax does by default)."""
+    try:
+        from jax._src import source_info_util
+    except ImportError:  # pragma: no cover - a jax without the module
+        return None
+    if not (hasattr(source_info_util, "user_context") and hasattr(source_info_util, "current")):
+        return None  # pragma: no cover
+    return source_info_util.current().traceback
+
+
+_KERNEL_SOURCE = _source_of_kernels()  # taken once, at import: the same object for every kernel trace
+
+
+def one_source(kernel):
+    """``kernel`` traced with every op at one source location (:data:`_KERNEL_SOURCE`) instead
+    of at the Python stack it is called from. XLA compiles a Triton kernel once per distinct
+    custom-call config, and the config holds the kernel's IR with its locations: the same
+    kernel traced at two call sites (MJX's solver computes the Newton direction before its loop
+    and in it; a vmapped loop body is traced again with its caller's traceback) would otherwise
+    differ in its locations only and be compiled twice (physics.md §6)."""
+    if _KERNEL_SOURCE is None:
+        return kernel  # pragma: no cover
+    from jax._src import source_info_util
+
+    def traced(*args, **kwargs):
+        with source_info_util.user_context(_KERNEL_SOURCE):
+            return kernel(*args, **kwargs)
+
+    # the kernel's name (a partial's function's), which names its Triton function and profile rows
+    traced.__name__ = traced.__qualname__ = getattr(kernel, "func", kernel).__name__
+    return traced
+
+
 def _launch(kernel, inputs, pads, out_rows: int, interpret: bool, zeroed: bool = False):
     """``kernel`` over the columns (the worlds) of ``inputs`` (each (entries, batch)) in programs
     of ``32 * KERNEL_WARPS`` columns, so that a world's entry is one coalesced load for the
@@ -483,7 +519,7 @@ def _launch(kernel, inputs, pads, out_rows: int, interpret: bool, zeroed: bool =
     if zeroed:
         inputs = [*inputs, jp.zeros((out_rows, padded), inputs[0].dtype)]
     out = pl.pallas_call(
-        functools.partial(kernel, block=block),
+        one_source(functools.partial(kernel, block=block)),
         out_shape=jax.ShapeDtypeStruct((out_rows, padded), inputs[0].dtype),
         grid=(padded // block,),
         input_output_aliases={len(inputs) - 1: 0} if zeroed else {},
