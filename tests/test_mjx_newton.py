@@ -149,11 +149,11 @@ def _triton_calls(lowered) -> list[tuple[str, bytes]]:
 
 
 def test_each_kernel_of_a_step_is_one_triton_program_for_xla_to_compile(pressed_stance):
-    """A step with the three kernel swaps, lowered for CUDA: MJX calls the Newton direction
-    before its solver loop and in it, and mjx_tree's factor and solve twice each, yet each
-    kernel's custom call carries the same config (its IR, locations included) at every call
-    site, so that XLA, whose Triton kernel cache is keyed by that config, compiles each once
-    (mjx_tree.one_source; without it the two Newton calls differ in their locations)."""
+    """A step with the three kernel swaps, lowered for CUDA: MJX factorises and solves at two
+    sites and calls the Newton direction before its solver loop and in it, yet each kernel is
+    one jitted Pallas call (mjx_tree._program: traced and lowered once, called from each site)
+    and its custom calls carry one config (its IR, locations included: mjx_tree.one_source),
+    so that XLA, whose Triton kernel cache is keyed by that config, compiles each once."""
     from foothold import mjx_linesearch
 
     model, physics, mx, d, _, _ = pressed_stance
@@ -163,5 +163,6 @@ def test_each_kernel_of_a_step_is_one_triton_program_for_xla_to_compile(pressed_
     calls = _triton_calls(lowered)
     names = [name for name, _ in calls]
     assert sorted(set(names)) == ["_factor_kernel", "_kernel", "_newton_kernel", "_solve_kernel"]
-    assert names.count("_newton_kernel") == 2 and names.count("_factor_kernel") == 2
     assert len(set(calls)) == 4  # one config per kernel
+    text = lowered.as_text()
+    assert text.count("call @_factor_kernel(") == 2 and names.count("_factor_kernel") == 1  # two sites, one program

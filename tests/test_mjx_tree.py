@@ -160,11 +160,11 @@ def test_the_option_is_a_bool_in_the_physics_config_and_off_by_default():
 def test_the_hexapods_legs_are_one_run_of_chains_side_by_side_padded_to_eight():
     tree = mjx_tree.tree_of(_stance_model().dof_parentid)
     # two masked chains in front, on the trunk's dofs 0..5
-    assert mjx_tree._runs(tree) == [mjx_tree._Run((0, 1, 2), 8, 3, lead=2)]
+    assert mjx_tree._runs(tree) == (mjx_tree._Run((0, 1, 2), 8, 3, lead=2),)
     # without dofs enough before the chains, the binary digits of their count
-    assert mjx_tree._runs(mjx_tree.tree_of([-1, 0, 0, 0])) == [mjx_tree._Run((0,), 4, 1, lead=1)]
+    assert mjx_tree._runs(mjx_tree.tree_of([-1, 0, 0, 0])) == (mjx_tree._Run((0,), 4, 1, lead=1),)
     short = mjx_tree.tree_of([-1, 0, 1, 0, 3, 0, 5])  # a trunk of one, three chains of two
-    assert mjx_tree._runs(short) == [mjx_tree._Run((1, 2), 2, 2), mjx_tree._Run((5, 6), 1, 2)]
+    assert mjx_tree._runs(short) == (mjx_tree._Run((1, 2), 2, 2), mjx_tree._Run((5, 6), 1, 2))
     uneven = mjx_tree.tree_of([-1, 0, 1, 2, 2, 4, 2, 6, 7])  # chains of 1, 2 and 3: one by one
     assert [(r.dofs, r.size) for r in mjx_tree._runs(uneven)] == [((3,), 1), ((4, 5), 1), ((6, 7, 8), 1)]
 

@@ -258,7 +258,7 @@ class _Run(NamedTuple):
     lead: int = 0
 
 
-def _runs(tree: Tree) -> list[_Run]:
+def _runs(tree: Tree) -> tuple[_Run, ...]:
     """The tree's chains as runs of a power of two of chains whose dofs step evenly: one run of
     each such group, padded in front with masked chains where there are dofs enough before it
     (one run compiles far faster than several: physics.md §6), else the binary digits of the
@@ -277,7 +277,7 @@ def _runs(tree: Tree) -> list[_Run]:
             size = 1 << (len(group) - c).bit_length() - 1 if even else 1
             runs.append(_Run(tuple(int(d) for d in group[c]), size, step))
             c += size
-    return runs
+    return tuple(runs)  # hashable: part of a kernel's key (_program)
 
 
 def _real(run: _Run, shape):
@@ -506,27 +506,46 @@ def _launch(kernel, inputs, pads, out_rows: int, interpret: bool, zeroed: bool =
     """``kernel`` over the columns (the worlds) of ``inputs`` (each (entries, batch)) in programs
     of ``32 * KERNEL_WARPS`` columns, so that a world's entry is one coalesced load for the
     program's worlds; a partial last program is padded with the columns ``pads``. ``zeroed``:
-    the output starts as zeros (an input the kernel writes in place)."""
-    from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as pltriton
-
+    the output starts as zeros (an input the kernel writes in place). ``kernel``: a function or
+    a ``functools.partial`` of one with hashable keywords (:func:`_program`'s key)."""
     block = 32 * KERNEL_WARPS
     batch = inputs[0].shape[1]
     padded = -(-batch // block) * block
     if padded != batch:
         inputs = [jp.concatenate([x, jp.broadcast_to(jp.asarray(pad, x.dtype)[:, None], (x.shape[0], padded - batch))],
                                  axis=1) for x, pad in zip(inputs, pads)]
-    if zeroed:
-        inputs = [*inputs, jp.zeros((out_rows, padded), inputs[0].dtype)]
-    out = pl.pallas_call(
-        one_source(functools.partial(kernel, block=block)),
-        out_shape=jax.ShapeDtypeStruct((out_rows, padded), inputs[0].dtype),
-        grid=(padded // block,),
-        input_output_aliases={len(inputs) - 1: 0} if zeroed else {},
-        compiler_params=pltriton.CompilerParams(num_warps=KERNEL_WARPS, num_stages=1),
-        interpret=interpret,
-    )(*inputs)
+    func, keywords = (kernel.func, kernel.keywords) if isinstance(kernel, functools.partial) else (kernel, {})
+    program = _program(func, tuple(sorted(keywords.items())), out_rows, padded, bool(zeroed), bool(interpret))
+    out = program(*inputs)
     return out[:, :batch] if padded != batch else out
+
+
+@functools.lru_cache(maxsize=None)
+def _program(func, keywords: tuple, out_rows: int, padded: int, zeroed: bool, interpret: bool):
+    """The jitted Pallas call of ``func(**keywords)`` on ``padded`` columns: one per kernel and
+    shape in a process, so that a kernel launched at several sites of a program (MJX factorises
+    and solves at two, and its solver computes the Newton direction before its loop and in it)
+    is traced and lowered once and called from each (XLA then inlines the calls and compiles
+    the one Triton program once)."""
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pltriton
+
+    block = 32 * KERNEL_WARPS
+
+    def run(*inputs):
+        if zeroed:
+            inputs = (*inputs, jp.zeros((out_rows, padded), inputs[0].dtype))
+        return pl.pallas_call(
+            one_source(functools.partial(func, block=block, **dict(keywords))),
+            out_shape=jax.ShapeDtypeStruct((out_rows, padded), inputs[0].dtype),
+            grid=(padded // block,),
+            input_output_aliases={len(inputs) - 1: 0} if zeroed else {},
+            compiler_params=pltriton.CompilerParams(num_warps=KERNEL_WARPS, num_stages=1),
+            interpret=interpret,
+        )(*inputs)
+
+    run.__name__ = run.__qualname__ = func.__name__
+    return jax.jit(run)
 
 
 class Kernels(NamedTuple):
