@@ -7,8 +7,9 @@ custom call's IR out of the lowered module as TTIR text, and, where the ``triton
 installed (``pip install triton``: not a foothold dependency), compiles it for an NVIDIA target
 (sm_90 by default, the H100/H200) with MLIR's pass timing, one kernel per subprocess. It writes
 per kernel the TTIR's size (lines, loads, stores), the compile seconds and the passes that took
-longest. pip's Triton is not the device's XLA's, so the seconds are a proxy for where the time
-goes, not the device's figure.
+longest, and for one MJX step with the three kernel swaps the Triton calls per kernel and the
+distinct programs among them (what XLA compiles). pip's Triton is not the device's XLA's, so
+the seconds are a proxy for where the time goes, not the device's figure.
 
 Usage: PYTHONPATH=src python benchmarks/triton_compile_parts.py [--kernel newton ...] [--arch 90]
        [--out benchmarks/acceptance/triton_compile_parts_<host>.json]
@@ -81,6 +82,53 @@ def triton_ir(fn, args) -> list[tuple[str, int]]:
     return out
 
 
+def step_calls(batch: int = 64) -> dict:
+    """The Triton custom calls of one vmapped MJX step of the stance world with the three kernel
+    swaps (their Pallas form), lowered for CUDA: the calls per kernel and the distinct configs
+    among them. XLA compiles one Triton program per distinct config (its kernel cache is keyed
+    by the call's config string, the IR's locations included), so ``configs`` is what a GPU
+    compiles; ``lower_s`` is the trace and lowering (physics.md §6)."""
+    import hashlib
+
+    import jax
+    import jax.numpy as jp
+    from jax._src.lib.mlir import ir
+    from mujoco import mjx
+
+    from foothold import mjx_collision, mjx_linesearch, mjx_newton, mjx_tree, sim, trials
+
+    config = trials.TrialConfig(backend="mjx")
+    model, physics = trials.world_model(config), config.sim
+    mx = mjx.put_model(model)
+    qpos = jp.tile(jp.asarray(model.qpos0, jp.float32), (batch, 1))
+    tic = time.perf_counter()
+    with (mjx_collision.use(physics.mjx_contacts, physics.mjx_collider), mjx_tree.use(model, "pallas"),
+          mjx_linesearch.use(model, "pallas"), mjx_newton.use(model, "pallas")):
+        d = jax.vmap(lambda q: mjx.make_data(mx).replace(qpos=q))(qpos)
+        lowered = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0))).trace(mx, d).lower(lowering_platforms=("cuda",))
+    lower_s = time.perf_counter() - tic
+    found: dict[str, list[str]] = {}
+
+    def walk(op):
+        for region in op.regions:
+            for block in region.blocks:
+                for inner in block.operations:
+                    if (inner.operation.name == "stablehlo.custom_call"
+                            and ir.StringAttr(inner.attributes["call_target_name"]).value == sim.TRITON_CUSTOM_CALL):
+                        config = inner.attributes["mhlo.backend_config"]
+                        digest = hashlib.sha256(str(config).encode()).hexdigest()[:16]
+                        found.setdefault(ir.StringAttr(config["name"]).value, []).append(digest)
+                    walk(inner.operation)
+
+    walk(lowered.compiler_ir("stablehlo").operation)
+    text = lowered.as_text()
+    return {"batch": batch, "lower_s": round(lower_s, 3),
+            "kernels": {name: {"custom_calls": len(digests), "configs": len(set(digests)),
+                               "call_sites": max(len(digests), text.count(f"call @{name}("))}
+                        for name, digests in sorted(found.items())},
+            "programs_xla_compiles": sum(len(set(d)) for d in found.values())}
+
+
 def compile_one(path: str, warps: int, arch: int) -> None:
     """(In a subprocess with MLIR_ENABLE_TIMING=1.) Compiles one TTIR file as XLA does, Triton's
     TTIR passes (canonicalisation, CSE, ...) first, then the rest; prints its seconds and the size
@@ -137,6 +185,8 @@ def main(argv=None):
     except ImportError:
         have_triton = False
         print("triton is not installed: TTIR sizes only (pip install triton to time the compile)", file=sys.stderr)
+    calls = step_calls()
+    print("step", calls, file=sys.stderr, flush=True)
     cases = kernel_cases()
     rows = {}
     with tempfile.TemporaryDirectory() as folder:
@@ -160,7 +210,7 @@ def main(argv=None):
             rows[name] = row
             print(name, row, file=sys.stderr, flush=True)
     write_acceptance({"benchmark": "triton_compile_parts", "arch": args.arch,
-                      "triton": triton.__version__ if have_triton else None, "kernels": rows,
+                      "triton": triton.__version__ if have_triton else None, "kernels": rows, "step_calls": calls,
                       "host": device_kind(None), "metadata": run_metadata()},
                      f"triton_compile_parts_{device_kind(None)}", args.out)
 
