@@ -488,7 +488,10 @@ def one_source(kernel):
     custom-call config, and the config holds the kernel's IR with its locations: the same
     kernel traced at two call sites (MJX's solver computes the Newton direction before its loop
     and in it; a vmapped loop body is traced again with its caller's traceback) would otherwise
-    differ in its locations only and be compiled twice (physics.md §6)."""
+    differ in its locations only and be compiled twice (physics.md §6). The price: an error
+    raised while a kernel is traced carries that one traceback (``_source_of_kernels`` at
+    import) as its "stack trace before transformation", not the kernel's line; its own
+    traceback still runs through the kernel."""
     if _KERNEL_SOURCE is None:
         return kernel  # pragma: no cover
     from jax._src import source_info_util
