@@ -92,10 +92,9 @@ def step_calls(batch: int = 64) -> dict:
 
     import jax
     import jax.numpy as jp
-    from jax._src.lib.mlir import ir
     from mujoco import mjx
 
-    from foothold import mjx_collision, mjx_linesearch, mjx_newton, mjx_tree, sim, trials
+    from foothold import mjx_collision, mjx_linesearch, mjx_newton, mjx_tree, trials
 
     config = trials.TrialConfig(backend="mjx")
     model, physics = trials.world_model(config), config.sim
@@ -108,19 +107,8 @@ def step_calls(batch: int = 64) -> dict:
         lowered = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0))).trace(mx, d).lower(lowering_platforms=("cuda",))
     lower_s = time.perf_counter() - tic
     found: dict[str, list[str]] = {}
-
-    def walk(op):
-        for region in op.regions:
-            for block in region.blocks:
-                for inner in block.operations:
-                    if (inner.operation.name == "stablehlo.custom_call"
-                            and ir.StringAttr(inner.attributes["call_target_name"]).value == sim.TRITON_CUSTOM_CALL):
-                        config = inner.attributes["mhlo.backend_config"]
-                        digest = hashlib.sha256(str(config).encode()).hexdigest()[:16]
-                        found.setdefault(ir.StringAttr(config["name"]).value, []).append(digest)
-                    walk(inner.operation)
-
-    walk(lowered.compiler_ir("stablehlo").operation)
+    for name, config in mjx_tree.triton_calls(lowered):
+        found.setdefault(name, []).append(hashlib.sha256(config.encode()).hexdigest()[:16])
     text = lowered.as_text()
     return {"batch": batch, "lower_s": round(lower_s, 3),
             "kernels": {name: {"custom_calls": len(digests), "configs": len(set(digests)),

@@ -128,26 +128,6 @@ def test_the_kernel_lowers_for_a_gpu_as_the_custom_call_sim_keeps(stance_tree):
     assert export.deserialize(kept.serialize()).platforms == ("cuda",)
 
 
-def _triton_calls(lowered) -> list[tuple[str, bytes]]:
-    """(kernel name, backend config as XLA reads it) of each Triton custom call in ``lowered``."""
-    from jax._src.lib.mlir import ir
-
-    calls = []
-
-    def walk(op):
-        for region in op.regions:
-            for block in region.blocks:
-                for inner in block.operations:
-                    if (inner.operation.name == "stablehlo.custom_call"
-                            and ir.StringAttr(inner.attributes["call_target_name"]).value == sim.TRITON_CUSTOM_CALL):
-                        config = inner.attributes["mhlo.backend_config"]
-                        calls.append((ir.StringAttr(config["name"]).value, str(config).encode()))
-                    walk(inner.operation)
-
-    walk(lowered.compiler_ir("stablehlo").operation)
-    return calls
-
-
 def test_each_kernel_of_a_step_is_one_triton_program_for_xla_to_compile(pressed_stance):
     """A step with the three kernel swaps, lowered for CUDA: MJX factorises and solves at two
     sites and calls the Newton direction before its solver loop and in it, yet each kernel is
@@ -160,7 +140,7 @@ def test_each_kernel_of_a_step_is_one_triton_program_for_xla_to_compile(pressed_
     with (mjx_collision.use(physics.mjx_contacts, physics.mjx_collider), mjx_tree.use(model, "pallas"),
           mjx_linesearch.use(model, "pallas"), mjx_newton.use(model, "pallas")):
         lowered = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0))).trace(mx, d).lower(lowering_platforms=("cuda",))
-    calls = _triton_calls(lowered)
+    calls = mjx_tree.triton_calls(lowered)
     names = [name for name, _ in calls]
     assert sorted(set(names)) == ["_factor_kernel", "_kernel", "_newton_kernel", "_solve_kernel"]
     assert len(set(calls)) == 4  # one config per kernel

@@ -551,6 +551,30 @@ def _program(func, keywords: tuple, out_rows: int, padded: int, zeroed: bool, in
     return jax.jit(run)
 
 
+def triton_calls(lowered) -> list[tuple[str, str]]:
+    """(kernel name, config string) of each Triton custom call of a program ``lowered`` for CUDA
+    (``jit(...).trace(...).lower(lowering_platforms=("cuda",))``): the string XLA keys its
+    Triton kernel cache by, so that the distinct strings are the programs it compiles."""
+    from jax._src.lib.mlir import ir
+
+    from foothold import sim
+
+    calls = []
+
+    def walk(op):
+        for region in op.regions:
+            for block in region.blocks:
+                for inner in block.operations:
+                    if (inner.operation.name == "stablehlo.custom_call"
+                            and ir.StringAttr(inner.attributes["call_target_name"]).value == sim.TRITON_CUSTOM_CALL):
+                        config = inner.attributes["mhlo.backend_config"]
+                        calls.append((ir.StringAttr(config["name"]).value, str(config)))
+                    walk(inner.operation)
+
+    walk(lowered.compiler_ir("stablehlo").operation)
+    return calls
+
+
 class Kernels(NamedTuple):
     """The kernels of one tree: ``factor(a)`` and ``solve(f, b)`` as :func:`factor` and
     :func:`solve`, per world; ``vmap`` batches each into one launch."""
