@@ -59,22 +59,10 @@ def triton_ir(fn, args) -> list[tuple[str, int]]:
     from jax._src.lib import triton as jax_triton
     from jax._src.lib.mlir import ir
 
-    module = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).compiler_ir("stablehlo")
-    calls = []
+    from foothold import mjx_tree
 
-    def walk(op):
-        for region in op.regions:
-            for block in region.blocks:
-                for inner in block.operations:
-                    if inner.operation.name == "stablehlo.custom_call" and "mhlo.backend_config" in inner.attributes:
-                        config = inner.attributes["mhlo.backend_config"]
-                        if "ir" in config:
-                            calls.append(config)
-                    walk(inner.operation)
-
-    walk(module.operation)
     out = []
-    for config in calls:
+    for config in mjx_tree.triton_configs(jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))):
         code = bytes(ir.StringAttr(config["ir"]).value_bytes)
         with ir.Context() as context:
             jax_triton.dialect.register_dialect(context)

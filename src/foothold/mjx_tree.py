@@ -551,15 +551,15 @@ def _program(func, keywords: tuple, out_rows: int, padded: int, zeroed: bool, in
     return jax.jit(run)
 
 
-def triton_calls(lowered) -> list[tuple[str, str]]:
-    """(kernel name, config string) of each Triton custom call of a program ``lowered`` for CUDA
-    (``jit(...).trace(...).lower(lowering_platforms=("cuda",))``): the string XLA keys its
-    Triton kernel cache by, so that the distinct strings are the programs it compiles."""
+def triton_configs(lowered) -> list:
+    """The backend config (an MLIR dictionary: the kernel's ``name``, its ``ir`` bytecode,
+    ``num_warps``, ...) of each Triton custom call of a program ``lowered`` for CUDA
+    (``jit(...).trace(...).lower(lowering_platforms=("cuda",))``), in the module's order."""
     from jax._src.lib.mlir import ir
 
     from foothold import sim
 
-    calls = []
+    configs = []
 
     def walk(op):
         for region in op.regions:
@@ -567,12 +567,20 @@ def triton_calls(lowered) -> list[tuple[str, str]]:
                 for inner in block.operations:
                     if (inner.operation.name == "stablehlo.custom_call"
                             and ir.StringAttr(inner.attributes["call_target_name"]).value == sim.TRITON_CUSTOM_CALL):
-                        config = inner.attributes["mhlo.backend_config"]
-                        calls.append((ir.StringAttr(config["name"]).value, str(config)))
+                        configs.append(inner.attributes["mhlo.backend_config"])
                     walk(inner.operation)
 
     walk(lowered.compiler_ir("stablehlo").operation)
-    return calls
+    return configs
+
+
+def triton_calls(lowered) -> list[tuple[str, str]]:
+    """(kernel name, config string) of each Triton custom call of ``lowered``
+    (:func:`triton_configs`): the string XLA keys its Triton kernel cache by, so that the
+    distinct strings are the programs it compiles."""
+    from jax._src.lib.mlir import ir
+
+    return [(ir.StringAttr(config["name"]).value, str(config)) for config in triton_configs(lowered)]
 
 
 class Kernels(NamedTuple):
